@@ -1,0 +1,15 @@
+"""Port-Hamiltonian core and FMI co-simulation units for a clamped Timoshenko beam.
+
+Subpackages and modules
+-----------------------
+ph          linear pH building block (structure, energy, midpoint and exact steppers)
+parameters  physical parameters, validation, fingerprint
+beam        Timoshenko beam model (``beam.model``) and its FMU slaves (``beam.slave``)
+object      mass-spring-damper object model and FMU slave
+controller  passive reduced LQG design (``controller.design``) and FMU slave
+plant       assembly, clamp constraint, multiplier elimination, level-set restriction
+reference   monolithic reference simulation
+
+The model modules import numpy and scipy only; FMI lives in the ``slave`` modules.
+"""
+__version__ = "0.1.0"

@@ -1,0 +1,248 @@
+r"""Plant assembly: beam + object + clamp, multiplier elimination, level-set restriction.
+
+Three levels of the same plant, each a :class:`~fmus.ph.PHSystem` with the
+three torques as inputs:
+
+1. **constrained** (``fom``, 4N + 4 states): power-conserving interconnection at b,
+
+   .. math:: J = \begin{bmatrix} J_d & B_b B_o^T \\ -B_o B_b^T & J_o \end{bmatrix},
+
+   (beam input (v(b), w(b)) = object velocities, object input = -(F(b), T(b))),
+   and the clamp ``v(a) = w(a) = 0`` kept as the constraint ``G^T Q x = 0`` with
+   multipliers ``lam = (F(a), T(a))`` (reaction force and torque).
+2. **eliminated** (4N + 2 states): with U an orthonormal basis of ker G^T,
+   ``z = U^T x``, ``Jbar = U^T J U``, ``Rbar = U^T R U``, ``Bbar = U^T B``,
+   ``Qs = (U^T Q^{-1} U)^{-1}``; back to physical states by ``x = Q^{-1} U Qs z``.
+3. **restricted** (4N states): the eliminated model has two conserved
+   quantities (object position minus beam tip kinematics) that no input
+   reaches; with C spanning the common left kernel of [Jbar, Rbar, Bbar] and W an
+   orthonormal basis of ker C^T the restriction to the zero level set is
+   ``(W^T Jbar W, W^T Rbar W, W^T Qs W, W^T Bbar)``, ``z = W zeta``.
+
+Physical read-outs (angular position at b, tip velocity, reaction force and
+torque) are available on every level through :meth:`Plant.output_rows` and
+:meth:`Plant.reactions`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+
+from .beam.model import BeamModel, beam_model
+from .object.model import object_model
+from .parameters import PlantParameters
+from .ph import PHSystem, _dense
+
+__all__ = ["Plant", "assemble_plant", "PHYSICAL_OUTPUTS"]
+
+#: Physical quantities reported by the plant and the reference.
+PHYSICAL_OUTPUTS = ("theta_b", "q_b", "v_b", "w_b", "beam_tip_rotation", "beam_tip_displacement")
+
+
+def _orth_complement(G: np.ndarray) -> np.ndarray:
+    """Orthonormal basis of ker G^T (columns), via a full QR of G."""
+    n, k = G.shape
+    Qf, Rf = np.linalg.qr(G, mode="complete")
+    rank = int(np.sum(np.abs(np.diag(Rf[:k, :k])) > 1e-12 * max(1.0, np.abs(Rf).max())))
+    return Qf[:, rank:]
+
+
+@dataclass(frozen=True, eq=False)
+class Plant:
+    """The clamped beam carrying the object, on all three levels.
+
+    Use :func:`assemble_plant` to build it.
+
+    Attributes
+    ----------
+    params : PlantParameters
+    beam : BeamModel
+    fom : PHSystem
+        Constrained model, 4N + 4 states, G = clamp, inputs tau_1..tau_m.
+    """
+
+    params: PlantParameters
+    beam: BeamModel
+    fom: PHSystem
+
+    # ---------------------------------------------------------------- indices
+    @property
+    def n_beam(self) -> int:
+        return 4 * self.params.N
+
+    def object_index(self, name: str) -> int:
+        """Index of object state ``q_1, q_2, p_1, p_2`` in the full state."""
+        return self.n_beam + ("q_1", "q_2", "p_1", "p_2").index(name)
+
+    # ------------------------------------------------------------- elimination
+    @cached_property
+    def U(self) -> np.ndarray:
+        """Orthonormal basis of ker G^T (n x (n - k))."""
+        return _orth_complement(_dense(self.fom.G))
+
+    @cached_property
+    def eliminated(self) -> PHSystem:
+        """Canonical ODE after eliminating the clamp multipliers (4N + 2 states)."""
+        s, U = self.fom, self.U
+        J, R, Q, B = (_dense(M) for M in (s.J, s.R, s.Q, s.B))
+        Qinv = np.linalg.inv(Q) if not _is_diag(Q) else np.diag(1.0 / np.diag(Q))
+        Qs = np.linalg.inv(U.T @ Qinv @ U)
+        Qs = 0.5 * (Qs + Qs.T)
+        Jb = U.T @ J @ U
+        Jb = 0.5 * (Jb - Jb.T)
+        Rb = U.T @ R @ U
+        Rb = 0.5 * (Rb + Rb.T)
+        return PHSystem(Jb, Rb, Qs, U.T @ B, input_names=s.input_names, sparse=False)
+
+    @cached_property
+    def X_eliminated(self) -> np.ndarray:
+        """Map z -> physical state x = Q^{-1} U Qs z (n x (n - k))."""
+        Q = _dense(self.fom.Q)
+        return np.linalg.solve(Q, self.U @ self.eliminated.Q)
+
+    @cached_property
+    def conserved(self) -> np.ndarray:
+        """Basis C of the common left kernel of [Jbar, Rbar, Bbar] (columns, orthonormal)."""
+        e = self.eliminated
+        M = np.hstack([e.J, e.R, e.B])
+        Uu, svals, _ = np.linalg.svd(M, full_matrices=True)
+        tol = max(M.shape) * np.finfo(float).eps * max(1.0, svals[0]) * 10
+        rank = int(np.sum(svals > tol))
+        return Uu[:, rank:]
+
+    @cached_property
+    def W(self) -> np.ndarray:
+        """Orthonormal basis of ker C^T ((n - k) x (n - k - c))."""
+        C = self.conserved
+        if C.shape[1] == 0:
+            return np.eye(self.eliminated.nstates)
+        return _orth_complement(C)
+
+    @cached_property
+    def restricted(self) -> PHSystem:
+        """Model on the zero level set of the conserved quantities (4N states); the design model."""
+        e, W = self.eliminated, self.W
+        Jr = W.T @ e.J @ W
+        Rr = W.T @ e.R @ W
+        Qr = W.T @ e.Q @ W
+        return PHSystem(0.5 * (Jr - Jr.T), 0.5 * (Rr + Rr.T), 0.5 * (Qr + Qr.T), W.T @ e.B,
+                        input_names=e.input_names, sparse=False)
+
+    @cached_property
+    def X_restricted(self) -> np.ndarray:
+        """Map zeta -> physical state x (n x 4N)."""
+        return self.X_eliminated @ self.W
+
+    def level(self, name: str) -> PHSystem:
+        """System on level ``'constrained'``, ``'eliminated'`` or ``'restricted'``."""
+        try:
+            return {"constrained": self.fom, "eliminated": self.eliminated, "restricted": self.restricted}[name]
+        except KeyError:
+            raise ValueError(f"level must be 'constrained', 'eliminated' or 'restricted'; got {name!r}") from None
+
+    def to_physical(self, level: str):
+        """Matrix mapping the state of ``level`` to the physical (constrained) state."""
+        if level == "constrained":
+            return np.eye(self.fom.nstates)
+        return {"eliminated": self.X_eliminated, "restricted": self.X_restricted}[level]
+
+    def from_physical(self, x, level: str, check: bool = True, tol: float = 1e-9) -> np.ndarray:
+        """Coordinates of a physical state on ``level``.
+
+        Raises
+        ------
+        ValueError
+            If ``check`` and x violates the clamp (for 'eliminated') or lies off
+            the zero level set of the conserved quantities (for 'restricted').
+        """
+        x = np.asarray(x, dtype=float)
+        if level == "constrained":
+            return x
+        scale = max(1.0, float(np.abs(x).max()))
+        if check:
+            viol = np.abs(self.fom.constraint_residual(x)).max()
+            if viol > tol * scale * max(1.0, np.abs(_dense(self.fom.Q)).max()):
+                raise ValueError(f"state violates the clamp: |v(a)|, |w(a)| up to {viol:.3e}")
+        z = self.U.T @ x
+        if level == "eliminated":
+            return z
+        if check:
+            c = np.abs(self.conserved.T @ z).max() if self.conserved.size else 0.0
+            if c > tol * scale:
+                raise ValueError(f"state is off the zero level set of the conserved quantities (|C^T z| = {c:.3e}); "
+                                 "use the 'eliminated' level for it")
+        return self.W.T @ z
+
+    # --------------------------------------------------------------- read-outs
+    @cached_property
+    def _physical_rows(self) -> dict:
+        n = self.fom.nstates
+        Q = _dense(self.fom.Q)
+        rows = {}
+        e = np.zeros(n)
+        e[self.object_index("q_2")] = 1.0
+        rows["theta_b"] = e.copy()
+        e[:] = 0.0
+        e[self.object_index("q_1")] = 1.0
+        rows["q_b"] = e.copy()
+        rows["v_b"] = Q[self.object_index("p_1")] * 1.0
+        rows["w_b"] = Q[self.object_index("p_2")] * 1.0
+        rows["beam_tip_rotation"] = np.concatenate([self.beam.tip_rotation_row(), np.zeros(4)])
+        rows["beam_tip_displacement"] = np.concatenate([self.beam.tip_displacement_row(), np.zeros(4)])
+        return rows
+
+    def output_rows(self, level: str = "constrained", names=PHYSICAL_OUTPUTS) -> np.ndarray:
+        """Rows mapping the state of ``level`` to the named physical quantities."""
+        P = np.vstack([self._physical_rows[n] for n in names])
+        return P @ self.to_physical(level)
+
+    def reactions(self, x, u) -> np.ndarray:
+        """Clamp reaction force and torque (F(a), T(a)) at physical state x with input u."""
+        return self.fom.multipliers(x, u)
+
+    def initial_state(self, tip_displacement: float = 0.0, tip_rotation: float = 0.0) -> np.ndarray:
+        """Physical state at rest with the beam in its static cantilever shape.
+
+        The object is placed at the beam tip (q1 = tip displacement, q2 = tip
+        rotation), so the state is on the clamp manifold and on the zero level set.
+        """
+        xb = self.beam.deflected_state(tip_displacement, tip_rotation)
+        return np.concatenate([xb, [tip_displacement, tip_rotation, 0.0, 0.0]])
+
+
+def _is_diag(M: np.ndarray) -> bool:
+    return bool(np.count_nonzero(M - np.diag(np.diag(M))) == 0)
+
+
+def assemble_plant(params: PlantParameters | None = None) -> Plant:
+    """Interconnect beam and object at b and add the clamp at a as a constraint.
+
+    Returns
+    -------
+    Plant
+        ``plant.fom`` has 4N + 4 states, 2 constraints, m torque inputs.
+    """
+    p = params or PlantParameters()
+    bm = beam_model(p)
+    ob = object_model(p)
+    bs = bm.system
+    nb = bs.nstates
+    Bfull = sp.csr_matrix(bs.B)
+    Bb = Bfull[:, 0:2]          # v_b, w_b columns
+    Ba = Bfull[:, 2:4]          # F_a, T_a columns: the clamp
+    Bd = Bfull[:, 4:]           # torques
+    Bo = sp.csr_matrix(ob.B)
+    coupling = Bb @ Bo.T        # beam <- object velocity
+    J = sp.bmat([[bs.J, coupling], [-coupling.T, sp.csr_matrix(ob.J)]], format="csr")
+    R = sp.block_diag([bs.R, sp.csr_matrix(ob.R)], format="csr")
+    Q = sp.block_diag([bs.Q, sp.csr_matrix(ob.Q)], format="csr")
+    B = sp.vstack([Bd, sp.csr_matrix((4, Bd.shape[1]))], format="csr")
+    G = sp.vstack([Ba, sp.csr_matrix((4, 2))], format="csr")
+    names = bs.input_names[4:]
+    fom = PHSystem(J, R, Q, B, G, input_names=names, constraint_names=("F_a", "T_a"),
+                   state_names=bs.state_names + ("q_1", "q_2", "p_1", "p_2"))
+    return Plant(p, bm, fom)
