@@ -1,0 +1,102 @@
+"""Beam.fmu: the discretised Timoshenko beam with free boundary ports (pythonfmu slave).
+
+Inputs ``v_b, w_b`` (velocities imposed at b), ``F_a, T_a`` (force and torque
+at a), ``tau_i`` (distributed torques); outputs ``F_b, T_b, v_a, w_a`` and the
+collocated torque outputs ``y_i``; energy outputs ``H, E_in, E_diss``. The
+clamp v_a = w_a = 0 is left to the master (choose F_a, T_a). Thin wrapper of
+:mod:`fmus.beam.model`.
+"""
+try:  # inside an FMU: make sure the bundled fmus package is importable (see fmus/fmu_bootstrap.py)
+    from fmu_bootstrap import use_bundled_fmus
+    use_bundled_fmus(__file__)
+except ImportError:  # building from the source tree
+    pass
+
+import numpy as np
+
+from fmus.beam.model import beam_model
+from fmus.parameters import PARAMETER_INFO, PlantParameters, range_problems
+from fmus.slave_base import POWER_NOTE, PortHamiltonianSlave
+
+BEAM_PARAMETERS = ("L", "rho", "I_rho", "EI", "K")
+
+
+class BeamBase(PortHamiltonianSlave):
+    """Shared variables of Beam and BeamClamped."""
+
+    clamped = False
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        p = PlantParameters.from_dict(self.build_info["parameters"]) if self.build_info else PlantParameters()
+        self.built = p
+        self.add_string_constant("plant_fingerprint", "fingerprint of the plant parameters this FMU was built for",
+                                 p.fingerprint())
+        for name in BEAM_PARAMETERS:
+            unit, desc, _ = PARAMETER_INFO[name]
+            self.add_real(name, "parameter", f"{desc} (> 0)", unit, getattr(p, name))
+        self.add_integer_parameter("N", "number of beam elements (>= 1); 4N states", p.N)
+        for i, (a, b) in enumerate(p.actuators, start=1):
+            self.add_real(f"act_{i}_a", "parameter", f"start of torque actuator interval {i}, 0 <= a < b <= L", "m", a)
+            self.add_real(f"act_{i}_b", "parameter", f"end of torque actuator interval {i}", "m", b)
+        self.add_real("w_tip_0", "parameter", "initial tip displacement: the beam starts at rest in the static "
+                                              "cantilever shape with this tip displacement", "m", 0.0)
+        self.add_real("phi_tip_0", "parameter", "initial tip rotation of that static shape", "rad", 0.0)
+        self.n_torques = len(p.actuators)
+        pw_b = "power into the beam at b is F_b*v_b + T_b*w_b"
+        pw_a = "power into the beam at a is -(F_a*v_a + T_a*w_a)"
+        self.add_real("v_b", "input", f"transverse velocity imposed at side b (z = L) [m/s]; {pw_b} ({POWER_NOTE})", "m/s")
+        self.add_real("w_b", "input", f"angular velocity imposed at side b [rad/s]; {pw_b} ({POWER_NOTE})", "rad/s")
+        if not self.clamped:
+            self.add_real("F_a", "input", f"force applied at side a (z = 0); the clamp reaction when the master "
+                                          f"holds v_a = 0 [N]; {pw_a} ({POWER_NOTE})", "N")
+            self.add_real("T_a", "input", f"torque applied at side a [N.m]; {pw_a} ({POWER_NOTE})", "N.m")
+        for i in range(1, self.n_torques + 1):
+            self.add_real(f"tau_{i}", "input", f"distributed torque density on actuator interval {i} [N.m/m]; "
+                                               f"power into the beam is tau_{i}*y_{i} ({POWER_NOTE})", "N")
+        self.add_real("F_b", "output", f"shear force at side b, collocated with v_b [N]; {pw_b}", "N")
+        self.add_real("T_b", "output", f"bending moment at side b, collocated with w_b [N.m]; {pw_b}", "N.m")
+        if not self.clamped:
+            self.add_real("v_a", "output", f"transverse velocity at side a [m/s]; {pw_a}", "m/s")
+            self.add_real("w_a", "output", f"angular velocity at side a [rad/s]; {pw_a}", "rad/s")
+        for i in range(1, self.n_torques + 1):
+            self.add_real(f"y_{i}", "output", f"collocated output of torque port {i}: integral of the angular "
+                                              f"velocity over interval {i} [m.rad/s]; power in is tau_{i}*y_{i}", "m/s")
+        if self.clamped:
+            self.add_real("F_a", "output", "clamp reaction force at side a (Lagrange multiplier, constant over the "
+                                           "last step) [N]; it does no work since v_a = 0", "N")
+            self.add_real("T_a", "output", "clamp reaction torque at side a (Lagrange multiplier) [N.m]", "N.m")
+        self.add_energy_outputs()
+
+    def current_parameters(self) -> PlantParameters:
+        acts = tuple((getattr(self, f"act_{i}_a"), getattr(self, f"act_{i}_b")) for i in range(1, self.n_torques + 1))
+        values = {n: getattr(self, n) for n in BEAM_PARAMETERS}
+        problems = range_problems(values, self.N, acts)
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self.built.with_updates(N=int(self.N), actuators=acts, **values)
+
+    def parameter_problems(self):
+        out = super().parameter_problems()
+        acts = tuple((getattr(self, f"act_{i}_a"), getattr(self, f"act_{i}_b")) for i in range(1, self.n_torques + 1))
+        return out + range_problems({n: getattr(self, n) for n in BEAM_PARAMETERS}, self.N, acts)
+
+    def initial_state(self, system):
+        return self.model.deflected_state(self.w_tip_0, self.phi_tip_0)
+
+
+class Beam(BeamBase):
+    """Timoshenko beam, free boundary ports (the master enforces the clamp)."""
+
+    description = "Timoshenko beam (structure-preserving pH discretisation), boundary ports free"
+
+    def make_system(self):
+        self.model = beam_model(self.current_parameters())
+        return self.model.system
+
+    def read_outputs(self, x, step_result=None):
+        y = self._system.output(x)
+        self.F_b, self.T_b = y[0], y[1]
+        self.v_a, self.w_a = -y[2], -y[3]
+        for i in range(self.n_torques):
+            setattr(self, f"y_{i + 1}", y[4 + i])

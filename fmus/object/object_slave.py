@@ -1,0 +1,61 @@
+"""Object.fmu: the mass-spring-damper object (pythonfmu slave of :mod:`fmus.object.model`).
+
+Inputs ``F, T`` (force and torque applied to the object); outputs ``v, w``
+(velocities), ``q_1, q_2`` (translation and rotation; q_2 is the angular
+position at b), ``H, E_in, E_diss``; parameters m_o, m_I, k1, k2, r1, r2 and
+the initial state.
+"""
+try:  # inside an FMU: make sure the bundled fmus package is importable (see fmus/fmu_bootstrap.py)
+    from fmu_bootstrap import use_bundled_fmus
+    use_bundled_fmus(__file__)
+except ImportError:  # building from the source tree
+    pass
+
+import numpy as np
+
+from fmus.object.model import object_model
+from fmus.parameters import PARAMETER_INFO, PlantParameters, range_problems
+from fmus.slave_base import POWER_NOTE, PortHamiltonianSlave
+
+OBJECT_PARAMETERS = ("m_o", "m_I", "k1", "k2", "r1", "r2")
+
+
+class Object(PortHamiltonianSlave):
+    """Mass-spring-damper in translation and rotation."""
+
+    description = "Manipulated object: mass-spring-damper in translation and rotation (pH)"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        p = PlantParameters.from_dict(self.build_info["parameters"]) if self.build_info else PlantParameters()
+        self.built = p
+        self.add_string_constant("plant_fingerprint", "fingerprint of the plant parameters this FMU was built for",
+                                 p.fingerprint())
+        for name in OBJECT_PARAMETERS:
+            unit, desc, zero_ok = PARAMETER_INFO[name]
+            self.add_real(name, "parameter", f"{desc} ({'>= 0' if zero_ok else '> 0'})", unit, getattr(p, name))
+        self.add_real("q_1_0", "parameter", "initial translation", "m", 0.0)
+        self.add_real("q_2_0", "parameter", "initial rotation", "rad", 0.0)
+        self.add_real("p_1_0", "parameter", "initial translational momentum", "kg.m/s", 0.0)
+        self.add_real("p_2_0", "parameter", "initial angular momentum", "kg.m2/s", 0.0)
+        pw = "power into the object is F*v + T*w"
+        self.add_real("F", "input", f"force applied to the object [N]; {pw} ({POWER_NOTE})", "N")
+        self.add_real("T", "input", f"torque applied to the object [N.m]; {pw} ({POWER_NOTE})", "N.m")
+        self.add_real("v", "output", f"translational velocity, collocated with F [m/s]; {pw}", "m/s")
+        self.add_real("w", "output", f"angular velocity, collocated with T [rad/s]; {pw}", "rad/s")
+        self.add_real("q_1", "output", "translation (spring extension) [m]", "m")
+        self.add_real("q_2", "output", "rotation: the angular position at b [rad]", "rad")
+        self.add_energy_outputs()
+
+    def parameter_problems(self):
+        return super().parameter_problems() + range_problems({n: getattr(self, n) for n in OBJECT_PARAMETERS})
+
+    def make_system(self):
+        return object_model(self.built.with_updates(**{n: getattr(self, n) for n in OBJECT_PARAMETERS}))
+
+    def initial_state(self, system):
+        return np.array([self.q_1_0, self.q_2_0, self.p_1_0, self.p_2_0], dtype=float)
+
+    def read_outputs(self, x, step_result=None):
+        self.v, self.w = self._system.output(x)
+        self.q_1, self.q_2 = float(x[0]), float(x[1])
