@@ -1,0 +1,191 @@
+"""One co-simulation unit driven through fmpy (the only way the master touches an FMU).
+
+:class:`FmuUnit` extracts an FMU, instantiates it with a logger that keeps the
+unit's messages, maps variable names to value references, and wraps every FMI
+call so that a failing status raises :class:`FmuCallError` naming the unit, the
+call, the simulation time and the status, together with the unit's last log
+messages.
+"""
+from __future__ import annotations
+
+import shutil
+import tempfile
+from ctypes import byref
+
+from fmpy import extract, read_model_description
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import (FMU2Slave, calloc, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, free)
+
+__all__ = ["FmuCallError", "FmuUnit"]
+
+_STATUS = ["ok", "warning", "discard", "error", "fatal", "pending"]
+
+
+class FmuCallError(RuntimeError):
+    """An FMI call returned a status other than OK (or warning).
+
+    Attributes
+    ----------
+    unit, call, time, status, messages
+    """
+
+    def __init__(self, unit: str, call: str, time: float, status: str, messages=()):
+        self.unit, self.call, self.time, self.status = unit, call, time, status
+        self.messages = list(messages)
+        detail = "; ".join(self.messages[-3:])
+        super().__init__(f"unit '{unit}': {call} failed at t = {time:.10g} s with status {status}"
+                         + (f": {detail}" if detail else ""))
+
+
+class FmuUnit:
+    """An FMI 2.0 co-simulation FMU instantiated through fmpy.
+
+    Parameters
+    ----------
+    path : str
+        The .fmu file.
+    name : str
+        Instance name (used in messages and result columns).
+    logging : bool
+        fmi2Instantiate's loggingOn (default True: pythonfmu forwards a unit's
+        error messages only with logging on).
+    """
+
+    def __init__(self, path: str, name: str, logging: bool = True):
+        self.path = str(path)
+        self.name = name
+        self.md = read_model_description(self.path)
+        self.variables = {v.name: v for v in self.md.modelVariables}
+        self.vr = {n: v.valueReference for n, v in self.variables.items()}
+        self.causality = {n: v.causality for n, v in self.variables.items()}
+        self.messages = []
+        self._dir = tempfile.mkdtemp(prefix=f"fmu_{name}_")
+        self._unzip = extract(self.path, unzipdir=self._dir)
+        self.time = 0.0
+        self._callbacks = self._make_callbacks()
+        cs = self.md.coSimulation
+        if cs is None:
+            raise ValueError(f"{self.path} is not a co-simulation FMU")
+        self.can_get_set_state = bool(cs.canGetAndSetFMUstate)
+        self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=self._unzip, modelIdentifier=cs.modelIdentifier,
+                             instanceName=name)
+        try:
+            self.fmu.instantiate(callbacks=self._callbacks, loggingOn=logging)
+        except Exception as exc:
+            raise FmuCallError(name, "fmi2Instantiate", 0.0, "error", self.messages) from exc
+        self._alive = True
+
+    # ------------------------------------------------------------- plumbing
+    def _make_callbacks(self):
+        def log(component, instance, status, category, message):
+            text = message.decode("utf-8", "replace") if message else ""
+            label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
+            self.messages.append(f"[{label}] {text}")
+
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(log)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        self._log_fn = log
+        try:
+            from fmpy.logging import addLoggerProxy
+            addLoggerProxy(byref(cb))
+        except Exception:  # noqa: BLE001 - messages then arrive unformatted
+            pass
+        return cb
+
+    def _call(self, call: str, fn, *args):
+        try:
+            return fn(*args)
+        except FMICallException as exc:
+            status = str(exc).split("(")[-1].rstrip(").") if "(" in str(exc) else "error"
+            raise FmuCallError(self.name, call, self.time, status, self.messages) from exc
+
+    def ref(self, name: str) -> int:
+        try:
+            return self.vr[name]
+        except KeyError:
+            raise KeyError(f"unit '{self.name}' has no variable '{name}'") from None
+
+    def names(self, causality: str):
+        """Variable names with the given causality, in model-description order."""
+        return [n for n, c in self.causality.items() if c == causality]
+
+    def start_value(self, name: str):
+        v = self.variables[name]
+        if v.start is None:
+            return None
+        if v.type == "Real":
+            return float(v.start)
+        if v.type == "Integer":
+            return int(v.start)
+        return v.start
+
+    # ---------------------------------------------------------------- calls
+    def initialize(self, start_time: float = 0.0, parameters: dict | None = None):
+        """setupExperiment, set parameters, enter and exit initialisation mode."""
+        self.time = float(start_time)
+        self._call("fmi2SetupExperiment", self.fmu.setupExperiment, None, start_time)
+        for name, value in (parameters or {}).items():
+            v = self.variables.get(name)
+            if v is None:
+                raise KeyError(f"unit '{self.name}' has no variable '{name}'")
+            if v.type == "Integer":
+                self._call("fmi2SetInteger", self.fmu.setInteger, [v.valueReference], [int(value)])
+            elif v.type == "String":
+                self._call("fmi2SetString", self.fmu.setString, [v.valueReference], [str(value)])
+            else:
+                self._call("fmi2SetReal", self.fmu.setReal, [v.valueReference], [float(value)])
+        self._call("fmi2EnterInitializationMode", self.fmu.enterInitializationMode)
+        self._call("fmi2ExitInitializationMode", self.fmu.exitInitializationMode)
+
+    def set_real(self, refs, values):
+        self._call("fmi2SetReal", self.fmu.setReal, refs, values)
+
+    def get_real(self, refs):
+        return self._call("fmi2GetReal", self.fmu.getReal, refs)
+
+    def get_string(self, name: str) -> str:
+        value = self._call("fmi2GetString", self.fmu.getString, [self.ref(name)])[0]
+        return value.decode("utf-8") if isinstance(value, bytes) else value
+
+    def do_step(self, t: float, h: float):
+        self._call("fmi2DoStep", self.fmu.doStep, t, h)
+        self.time = t + h
+
+    def get_state(self):
+        return self._call("fmi2GetFMUstate", self.fmu.getFMUstate)
+
+    def set_state(self, state, time: float):
+        self._call("fmi2SetFMUstate", self.fmu.setFMUstate, state)
+        self.time = time
+
+    def free_state(self, state):
+        self._call("fmi2FreeFMUstate", self.fmu.freeFMUstate, state)
+
+    def serialize_state(self, state) -> bytes:
+        return self._call("fmi2SerializeFMUstate", self.fmu.serializeFMUstate, state)
+
+    def deserialize_state(self, data: bytes):
+        return self._call("fmi2DeSerializeFMUstate", self.fmu.deSerializeFMUstate, data)
+
+    def close(self):
+        """Terminate and free the instance, remove the extracted files (safe to call twice)."""
+        if getattr(self, "_alive", False):
+            self._alive = False
+            try:
+                self.fmu.terminate()
+            except Exception:  # noqa: BLE001 - a failed unit may refuse to terminate
+                pass
+            try:
+                self.fmu.freeInstance()
+            except Exception:  # noqa: BLE001
+                pass
+        shutil.rmtree(getattr(self, "_dir", ""), ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
