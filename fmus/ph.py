@@ -365,8 +365,11 @@ class MidpointStepper:
     .. math:: H(x_1) - H(x_0) = h\, y_m^T u - h\, e_m^T R e_m + h\,(G^T e_m)^T \lambda.
 
     The matrix :math:`I - \tfrac h2 A` (bordered by G with constraints) is
-    factorised once per step size and cached (sparse LU above
-    ``SPARSE_THRESHOLD`` states, so a step is O(n) for banded systems).
+    factorised once per step size and cached: dense LU for small systems, sparse
+    LU (SuperLU, COLAMD ordering) above ``SPARSE_THRESHOLD`` states, so a step
+    of the banded beam costs O(n). (Solving for x_m and setting x_1 = 2 x_m - x_0
+    saves the product with A but doubles the rounding in the energy identity;
+    a LAPACK banded solve was slower than SuperLU here: both measured, both dropped.)
 
     Parameters
     ----------
@@ -380,13 +383,28 @@ class MidpointStepper:
         self._cache: dict = {}
         self._cache_size = int(cache_size)
         s = system
-        self._A = s.A if not s.sparse else sp.csr_matrix(s.A)
-        self._Q = s.Q
-        self._R = s.R
+        self._A = sp.csr_matrix(s.A) if s.sparse else s.A
         self._B = s.B
         self._Bt = s.B.T.tocsr() if s.sparse else np.ascontiguousarray(s.B.T)
+        self._qdiag = (s.Q.diagonal() if s.sparse else np.diag(s.Q)).copy() if _is_diagonal(s.Q) else None
+        self._Q = s.Q
+        self._R = s.R
         self._R_zero = _absmax(s.R) == 0.0
         self._G = s.G
+        self._GtQ = None if s.G is None else (s.G.T @ s.Q)
+
+    # fast read-outs used by the FMUs ---------------------------------------
+    def effort(self, x) -> np.ndarray:
+        """e = Q x."""
+        return self._qdiag * x if self._qdiag is not None else np.asarray(self._Q @ x).ravel()
+
+    def energy(self, x) -> float:
+        """H(x) = 1/2 x^T Q x."""
+        return 0.5 * float(x @ self.effort(x))
+
+    def output(self, x) -> np.ndarray:
+        """y = B^T Q x."""
+        return np.asarray(self._Bt @ self.effort(x)).ravel()
 
     def _factor(self, h: float):
         fac = self._cache.get(h)
@@ -395,20 +413,16 @@ class MidpointStepper:
         s = self.system
         n, k = s.nstates, s.nconstraints
         if s.sparse:
-            I = sp.identity(n, format="csc")
-            M = I - (0.5 * h) * self._A
+            M = sp.identity(n, format="csc") - (0.5 * h) * self._A
             if k:
-                GtQ = (s.G.T @ s.Q)
-                M = sp.bmat([[M, -h * s.G], [GtQ, None]], format="csc")
-            lu = spla.splu(sp.csc_matrix(M))
-            fac = ("sparse", lu.solve)
+                M = sp.bmat([[M, -h * s.G], [self._GtQ, None]], format="csc")
+            fac = spla.splu(sp.csc_matrix(M)).solve
         else:
             M = np.eye(n) - (0.5 * h) * self._A
             if k:
-                GtQ = s.G.T @ s.Q
-                M = np.block([[M, -h * s.G], [GtQ, np.zeros((k, k))]])
+                M = np.block([[M, -h * s.G], [self._GtQ, np.zeros((k, k))]])
             lu = sla.lu_factor(M)
-            fac = ("dense", lambda rhs, lu=lu: sla.lu_solve(lu, rhs, check_finite=False))
+            fac = lambda rhs, lu=lu: sla.lu_solve(lu, rhs, check_finite=False)
         if len(self._cache) >= self._cache_size:
             self._cache.pop(next(iter(self._cache)))
         self._cache[h] = fac
@@ -433,21 +447,20 @@ class MidpointStepper:
         n, k = s.nstates, s.nconstraints
         x0 = np.asarray(x0, dtype=float)
         u = np.asarray(u, dtype=float)
-        _, solve = self._factor(float(h))
-        Bu = self._B @ u
-        rhs = x0 + (0.5 * h) * (self._A @ x0) + h * np.asarray(Bu).ravel()
+        solve = self._factor(float(h))
+        rhs = x0 + (0.5 * h) * np.asarray(self._A @ x0).ravel() + h * np.asarray(self._B @ u).ravel()
         if k:
             rhs = np.concatenate([rhs, np.zeros(k)])
         sol = solve(rhs)
         x1 = sol[:n]
         lam = sol[n:] if k else np.zeros(0)
         xm = 0.5 * (x0 + x1)
-        em = self._Q @ xm
-        y_mid = self._Bt @ em
+        em = self.effort(xm)
+        y_mid = np.asarray(self._Bt @ em).ravel()
         E_in = h * float(y_mid @ u)
         E_diss = 0.0 if self._R_zero else h * float(em @ (self._R @ em))
         E_c = h * float((self._G.T @ em) @ lam) if k else 0.0
-        return StepResult(x1, np.asarray(y_mid).ravel(), lam, E_in, E_diss, E_c)
+        return StepResult(x1, y_mid, lam, E_in, E_diss, E_c)
 
 
 class ExactStepper:

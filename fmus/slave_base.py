@@ -152,7 +152,7 @@ class PortHamiltonianSlave(Fmi2Slave):
         self._system = system
         self._stepper = MidpointStepper(system)
         self._x = x0
-        self.H = system.energy(x0)
+        self.H = self._stepper.energy(x0)
         self.E_in = 0.0
         self.E_diss = 0.0
         self.read_outputs(x0)
@@ -186,7 +186,7 @@ class PortHamiltonianSlave(Fmi2Slave):
         self._x = res.x
         self.E_in += res.E_in
         self.E_diss += res.E_diss
-        self.H = self._system.energy(res.x)
+        self.H = self._stepper.energy(res.x)
         self.time = current_time + step_size
         self.read_outputs(res.x, res)
         return True

@@ -8,6 +8,8 @@ messages.
 """
 from __future__ import annotations
 
+import atexit
+import os
 import shutil
 import tempfile
 from ctypes import byref
@@ -20,6 +22,26 @@ from fmpy.fmi2 import (FMU2Slave, calloc, fmi2CallbackAllocateMemoryTYPE, fmi2Ca
 __all__ = ["FmuCallError", "FmuUnit"]
 
 _STATUS = ["ok", "warning", "discard", "error", "fatal", "pending"]
+
+#: (path, size, mtime) -> extraction folder, shared by all instances of one FMU in this process
+_EXTRACTED: dict = {}
+
+
+def _extracted(path: str) -> str:
+    """Extract an FMU once per process (instances share the folder; removed at exit)."""
+    st = os.stat(path)
+    key = (os.path.abspath(path), st.st_size, st.st_mtime_ns)
+    d = _EXTRACTED.get(key)
+    if d is None or not os.path.isdir(d):
+        d = extract(path, unzipdir=tempfile.mkdtemp(prefix="fmu_"))
+        _EXTRACTED[key] = d
+    return d
+
+
+@atexit.register
+def _cleanup_extracted():
+    for d in _EXTRACTED.values():
+        shutil.rmtree(d, ignore_errors=True)
 
 
 class FmuCallError(RuntimeError):
@@ -60,8 +82,7 @@ class FmuUnit:
         self.vr = {n: v.valueReference for n, v in self.variables.items()}
         self.causality = {n: v.causality for n, v in self.variables.items()}
         self.messages = []
-        self._dir = tempfile.mkdtemp(prefix=f"fmu_{name}_")
-        self._unzip = extract(self.path, unzipdir=self._dir)
+        self._unzip = _extracted(self.path)
         self.time = 0.0
         self._callbacks = self._make_callbacks()
         cs = self.md.coSimulation
@@ -171,7 +192,7 @@ class FmuUnit:
         return self._call("fmi2DeSerializeFMUstate", self.fmu.deSerializeFMUstate, data)
 
     def close(self):
-        """Terminate and free the instance, remove the extracted files (safe to call twice)."""
+        """Terminate and free the instance (safe to call twice)."""
         if getattr(self, "_alive", False):
             self._alive = False
             try:
@@ -182,7 +203,6 @@ class FmuUnit:
                 self.fmu.freeInstance()
             except Exception:  # noqa: BLE001
                 pass
-        shutil.rmtree(getattr(self, "_dir", ""), ignore_errors=True)
 
     def __enter__(self):
         return self

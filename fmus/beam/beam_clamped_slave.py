@@ -32,7 +32,7 @@ class BeamClamped(BeamBase):
                         constraint_names=("F_a", "T_a"), sparse=s.sparse)
 
     def read_outputs(self, x, step_result=None):
-        y = self._system.output(x)
+        y = self._stepper.output(x)
         self.F_b, self.T_b = y[0], y[1]
         for i in range(self.n_torques):
             setattr(self, f"y_{i + 1}", y[2 + i])

@@ -95,7 +95,7 @@ class Beam(BeamBase):
         return self.model.system
 
     def read_outputs(self, x, step_result=None):
-        y = self._system.output(x)
+        y = self._stepper.output(x)
         self.F_b, self.T_b = y[0], y[1]
         self.v_a, self.w_a = -y[2], -y[3]
         for i in range(self.n_torques):

@@ -51,6 +51,6 @@ class Controller(PortHamiltonianSlave):
         return system
 
     def read_outputs(self, x, step_result=None):
-        u = self._system.output(x)
+        u = self._stepper.output(x)
         for i in range(self.m):
             setattr(self, f"u_{i + 1}", float(u[i]))

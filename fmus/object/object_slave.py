@@ -57,5 +57,5 @@ class Object(PortHamiltonianSlave):
         return np.array([self.q_1_0, self.q_2_0, self.p_1_0, self.p_2_0], dtype=float)
 
     def read_outputs(self, x, step_result=None):
-        self.v, self.w = self._system.output(x)
+        self.v, self.w = self._stepper.output(x)
         self.q_1, self.q_2 = float(x[0]), float(x[1])

@@ -52,4 +52,4 @@ def test_bad_input_gives_error_status_and_message(bad, key, fragments):
 def test_repeated_instantiate_free_keeps_memory_flat(fmu_dir):
     res = probe(fmu_dir, "instantiate-free")
     growth_mib = (res["rss_kib_after_100"] - res["rss_kib_after_10"]) / 1024
-    assert growth_mib < 40, res
+    assert growth_mib < 20, res
