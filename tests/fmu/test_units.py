@@ -103,10 +103,10 @@ def test_port_energy_balance_from_fmu_outputs(fmu_dir, name, params):
 def _model_run(system, x0, U, Hs, out_fn):
     st = MidpointStepper(system)
     x = x0
-    outs = [out_fn(x)]
+    outs = [out_fn(st, x)]
     for u, h in zip(U, Hs):
         x = st.step(x, u, h).x
-        outs.append(out_fn(x))
+        outs.append(out_fn(st, x))
     return np.array(outs)
 
 
@@ -118,7 +118,7 @@ def test_beam_fmu_equals_shared_stepper(fmu_dir):
     finally:
         u.close()
     s = beam_model(PlantParameters()).system
-    ref = _model_run(s, np.zeros(s.nstates), U, Hs, lambda x: s.output(x) * np.array([1, 1, -1, -1, 1, 1, 1]))
+    ref = _model_run(s, np.zeros(s.nstates), U, Hs, lambda st, x: st.output(x) * np.array([1, 1, -1, -1, 1, 1, 1]))
     got = np.column_stack([rec[n] for n in ("F_b", "T_b", "v_a", "w_a", "y_1", "y_2", "y_3")])
     np.testing.assert_array_equal(got, ref)
 
@@ -131,7 +131,7 @@ def test_object_and_controller_fmus_equal_shared_stepper(fmu_dir, tmp_path):
     finally:
         o.close()
     s = object_model(PlantParameters())
-    ref = _model_run(s, np.zeros(4), U, Hs, lambda x: np.concatenate([s.output(x), x[:2]]))
+    ref = _model_run(s, np.zeros(4), U, Hs, lambda st, x: np.concatenate([st.output(x), x[:2]]))
     np.testing.assert_array_equal(np.column_stack([rec[n] for n in ("v", "w", "q_1", "q_2")]), ref)
     import json, zipfile as zf
     with zf.ZipFile(f"{fmu_dir}/Controller.fmu") as z:
@@ -142,7 +142,7 @@ def test_object_and_controller_fmus_equal_shared_stepper(fmu_dir, tmp_path):
         rec, U, Hs = run_random(c, 200, rng, step_sizes=(0.01,), record=("u_1", "u_2", "u_3"))
     finally:
         c.close()
-    ref = _model_run(cs, np.zeros(cs.nstates), U, Hs, cs.output)
+    ref = _model_run(cs, np.zeros(cs.nstates), U, Hs, lambda st, x: st.output(x))
     np.testing.assert_array_equal(np.column_stack([rec[n] for n in ("u_1", "u_2", "u_3")]), ref)
 
 
