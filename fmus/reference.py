@@ -70,7 +70,10 @@ def simulate(plant: Plant, stop_time: float, step_size: float, inputs=None, meth
         Physical initial state (4N + 4); default: at rest.
     controller : PHSystem, optional
         Closes the loop (plant input = inputs - controller output); its state starts at 0.
-    level : {'eliminated', 'restricted'}
+    level : {'eliminated', 'restricted', 'constrained'}
+        'constrained' (midpoint only) steps the DAE with the clamp at the end of
+        each step and reports the step multipliers as F_a, T_a (the values a
+        co-simulation holds over the step).
 
     Returns
     -------
@@ -104,19 +107,24 @@ def simulate(plant: Plant, stop_time: float, step_size: float, inputs=None, meth
     steps = int(round(stop_time / step_size))
     h = float(step_size)
     cols = {name: np.empty(steps + 1) for name in REFERENCE_COLUMNS}
+    if method == "exact" and level == "constrained":
+        raise ValueError("the exact step needs an unconstrained level: use 'eliminated' or 'restricted'")
     stepper = MidpointStepper(sys) if method == "midpoint" else ExactStepper(sys)
     Q = sys.Q
     E_in = 0.0
     E_diss = 0.0 if method == "midpoint" else np.nan
     H0 = 0.5 * float(x @ Q @ x)
 
-    def record(k, x, u, E_in, E_diss):
+    def record(k, x, u, E_in, E_diss, lam=None):
         xp = Xphys @ x[:nz]
         t = k * h
         cols["time"][k] = t
         cols["theta_b"][k], cols["q_b"][k], cols["v_b"][k], cols["w_b"][k] = rows @ xp
         u_plant = u if controller is None else u - controller.B.T @ controller.Q @ x[nz:]
-        cols["F_a"][k], cols["T_a"][k] = plant.reactions(xp, u_plant)
+        if lam is None and level == "constrained":
+            cols["F_a"][k] = cols["T_a"][k] = 0.0  # no step held yet (the co-simulation's convention)
+        else:
+            cols["F_a"][k], cols["T_a"][k] = plant.reactions(xp, u_plant) if lam is None or not lam.size else lam
         H = 0.5 * float(x @ Q @ x)
         cols["H"][k] = H
         cols["E_in"][k] = E_in
@@ -125,6 +133,7 @@ def simulate(plant: Plant, stop_time: float, step_size: float, inputs=None, meth
 
     u = u_of(0.0)
     record(0, x, u, E_in, E_diss)
+    lam = None
     for k in range(steps):
         u = u_of(k * h)
         if method == "midpoint":
@@ -132,9 +141,9 @@ def simulate(plant: Plant, stop_time: float, step_size: float, inputs=None, meth
             x = res.x
             E_in += res.E_in
             E_diss += res.E_diss
+            lam = res.lam
         else:
             x = stepper.step(x, u, h)
-            # supplied energy is not exact between samples; trapezoid of y^T u for information
-            E_in = np.nan
-        record(k + 1, x, u_of((k + 1) * h) if k + 1 < steps else u, E_in, E_diss)
+            E_in = np.nan  # the supplied energy between samples is not available from the exact step
+        record(k + 1, x, u_of((k + 1) * h) if k + 1 < steps else u, E_in, E_diss, lam)
     return ReferenceResult(cols, method, level)

@@ -301,7 +301,7 @@ def closed_loop(plant: PHSystem, controller) -> PHSystem:
               B_{cl} = \begin{bmatrix} B \\ 0 \end{bmatrix}
 
     (when R_c is indefinite the returned object is not a validated PHSystem but
-    has the same fields).
+    has the same fields). Constraints G of the plant are kept (padded with zeros).
     """
     p = plant.dense()
     c = controller
@@ -310,8 +310,9 @@ def closed_loop(plant: PHSystem, controller) -> PHSystem:
     R = sla.block_diag(p.R, c.R)
     Q = sla.block_diag(p.Q, c.Q)
     B = np.vstack([p.B, np.zeros((nc, m))])
+    G = None if p.G is None else np.vstack([p.G, np.zeros((nc, p.G.shape[1]))])
     try:
-        return PHSystem(J, R, Q, B, input_names=p.input_names, sparse=False, tol=1e-12)
+        return PHSystem(J, R, Q, B, G, input_names=p.input_names, sparse=False, tol=1e-12)
     except ValueError:
         return _RawController(J, R, Q, B)
 

@@ -1,0 +1,186 @@
+"""Command-line glue for ``run``, ``reference SCENARIO`` and ``compare``."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+
+import numpy as np
+
+from .master import RunFailed, resolve_fmus, run_system, unit_infos
+from .system import ScenarioError, load_scenario
+
+__all__ = ["run_scenario_cli", "reference_scenario", "compare_cli", "monolithic_for_scenario", "read_results",
+           "compare_results"]
+
+
+def read_results(path: str) -> dict:
+    """Columns of a results.csv as float arrays."""
+    with open(path) as f:
+        rows = list(csv.reader(f))
+    head = rows[0]
+    data = np.array([[float(v) for v in r] for r in rows[1:]]) if len(rows) > 1 else np.zeros((0, len(head)))
+    return {name: data[:, i] for i, name in enumerate(head)}
+
+
+def _plots(out: str, res: dict, energy_hist: dict | None, title: str):
+    from .plots import plot_energy, plot_series
+
+    if "object.q_2" in res:
+        plot_series(os.path.join(out, "theta_b.png"), res["time"], {"object.q_2": res["object.q_2"]},
+                    "angular position at b [rad]", title)
+    if energy_hist:
+        t = np.asarray(energy_hist["time"])
+        H = np.asarray(energy_hist["H"])
+        plot_energy(os.path.join(out, "energy.png"), t, {
+            "stored H (all units)": H, "external supply": np.asarray(energy_hist["E_ext"]),
+            "dissipated": np.asarray(energy_hist["E_diss"]),
+            "bond residual (cumulated)": np.asarray(energy_hist["bond_residual"]),
+            "residual": np.asarray(energy_hist["total_residual"])}, f"Energy, {title}")
+
+
+def run_scenario_cli(args) -> int:
+    spec = load_scenario(args.scenario)
+    out = args.out or os.path.join("results", spec.name)
+    algorithm = args.algorithm or spec.algorithm
+    try:
+        res = run_system(spec, out, fmu_dir=args.fmu_dir, algorithm=algorithm, step_size=args.step_size,
+                         stop_time=args.stop_time, progress=not args.quiet)
+        complete = True
+    except RunFailed as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        complete = False
+        res = None
+    results = read_results(os.path.join(out, "results.csv")) if os.path.exists(os.path.join(out, "results.csv")) else {}
+    with open(os.path.join(out, "energy.json")) as f:
+        energy = json.load(f)
+    hist = _energy_history_from(res)
+    _plots(out, results, hist, f"{spec.name} ({algorithm}, h = {energy.get('step_size')})")
+    if not complete:
+        return 1
+    e = res.energy
+    print(f"{spec.name}: {res.steps} steps of {energy['step_size']:g} s with {algorithm} in {res.wall_time:.1f} s")
+    print(f"  wrote {out}/results.csv, {out}/energy.json, {out}/theta_b.png, {out}/energy.png")
+    print(f"  final angular position at b: {results['object.q_2'][-1]:.6f} rad" if "object.q_2" in results else "")
+    print(f"  energy: total balance residual {e['total_residual']:.3e} J (scale {e['energy_scale']:.3e} J), "
+          f"bond residuals {e['bond_residual_sum']:.3e} J, max constraint violation {e['max_constraint_violation']:.2e}")
+    return 0
+
+
+def _energy_history_from(res):
+    return getattr(res, "history", None)
+
+
+# -------------------------------------------------------------------- reference
+def monolithic_for_scenario(spec, method: str, stop_time=None, step_size=None, paths=None):
+    """The monolithic solution of a scenario built from the suite's units.
+
+    Reads the plant parameters and the controller from the scenario's FMUs
+    (build info), the unit parameter overrides (initial deflection, object
+    parameters), the step/constant sources on the torques, and whether the
+    actuator bonds close the loop with a controller.
+
+    Returns
+    -------
+    dict
+        Columns in the layout of results.csv: time, object.q_1, object.q_2,
+        object.v, object.w, beam.F_a, beam.T_a, plus H, E_in, E_diss.
+    """
+    import zipfile
+
+    from fmus.controller.model import controller_from_dict
+    from fmus.parameters import PARAMETER_INFO, PlantParameters
+    from fmus.plant import assemble_plant
+    from fmus.reference import simulate
+
+    paths = paths or resolve_fmus(spec)
+    infos = unit_infos(paths)
+    models = {n: i["model"] for n, i in infos.items()}
+    beam = next((n for n, m in models.items() if m in ("Beam", "BeamClamped")), None)
+    obj = next((n for n, m in models.items() if m == "Object"), None)
+    ctrl = next((n for n, m in models.items() if m == "Controller"), None)
+    if beam is None or obj is None:
+        raise ScenarioError(spec.path, ["the monolithic reference needs a Beam (or BeamClamped) and an Object unit"])
+    from .system import effective_plant
+    params = effective_plant(spec, {n: infos[n] for n in (beam, obj)})
+    if params is None:
+        raise ScenarioError(spec.path, ["cannot form the plant parameters from the beam and object units"])
+    plant = assemble_plant(params)
+    bp = dict(infos[beam]["starts"]); bp.update(spec.units[beam].parameters)
+    op = dict(infos[obj]["starts"]); op.update(spec.units[obj].parameters)
+    x0 = plant.initial_state(float(bp.get("w_tip_0", 0.0)), float(bp.get("phi_tip_0", 0.0)))
+    for i, name in enumerate(("q_1_0", "q_2_0", "p_1_0", "p_2_0")):
+        x0[plant.n_beam + i] = float(op.get(name, 0.0))
+    m = plant.fom.ninputs
+    srcs = {i: [s for s in spec.sources if s.input.unit == beam and s.input.var == f"tau_{i + 1}"] for i in range(m)}
+    inputs = lambda t: np.array([sum(s(t) for s in srcs[i]) for i in range(m)])
+    controller = None
+    if ctrl is not None and any(b.b_in.unit == ctrl or b.a_in.unit == ctrl for b in spec.bonds):
+        with zipfile.ZipFile(paths[ctrl]) as z:
+            info = json.loads(z.read("resources/build_info.json"))
+        controller, _ = controller_from_dict(info["controller"])
+    stop = float(stop_time or spec.stop_time)
+    h = float(step_size or spec.step_size)
+    level = "constrained" if method == "midpoint" else "eliminated"
+    r = simulate(plant, stop, h, inputs=inputs, method=method, x0=x0, controller=controller, level=level)
+    return {"time": r["time"], "object.q_1": r["q_b"], "object.q_2": r["theta_b"], "object.v": r["v_b"],
+            "object.w": r["w_b"], "beam.F_a": r["F_a"], "beam.T_a": r["T_a"], "H": r["H"], "E_in": r["E_in"],
+            "E_diss": r["E_diss"]}
+
+
+def _write_columns(path, cols):
+    names = list(cols)
+    np.savetxt(path, np.column_stack([cols[n] for n in names]), delimiter=",", header=",".join(names), comments="",
+               fmt="%.17g")
+
+
+def reference_scenario(args) -> int:
+    spec = load_scenario(args.scenario)
+    out = args.out if args.out != "results/reference" else os.path.join("results", f"{spec.name}_reference")
+    os.makedirs(out, exist_ok=True)
+    exact = monolithic_for_scenario(spec, "exact", args.stop_time, args.step_size)
+    mid = monolithic_for_scenario(spec, "midpoint", args.stop_time, args.step_size)
+    _write_columns(os.path.join(out, "results.csv"), mid)
+    _write_columns(os.path.join(out, "results_exact.csv"), exact)
+    from .plots import plot_series
+    plot_series(os.path.join(out, "theta_b.png"), exact["time"],
+                {"exact": exact["object.q_2"], "implicit midpoint": mid["object.q_2"]},
+                "angular position at b [rad]", f"{spec.name}: monolithic reference")
+    print(f"wrote {out}/results.csv (implicit midpoint), {out}/results_exact.csv (exact) and {out}/theta_b.png")
+    return 0
+
+
+# ---------------------------------------------------------------------- compare
+def compare_results(run: dict, ref: dict) -> list:
+    """Rows (column, max abs deviation, max relative deviation, samples) over shared columns and times."""
+    t_run, t_ref = run["time"], ref["time"]
+    n = min(len(t_run), len(t_ref))
+    if n == 0:
+        raise ValueError("no samples to compare")
+    if np.abs(t_run[:n] - t_ref[:n]).max() > 1e-9 * max(1.0, t_run[n - 1]):
+        raise ValueError("the two result files are sampled at different times; compare runs with the same step size")
+    rows = []
+    for col in run:
+        if col == "time" or col not in ref:
+            continue
+        a, b = run[col][:n], ref[col][:n]
+        dev = np.abs(a - b)
+        scale = max(np.abs(b).max(), 1e-300)
+        rows.append((col, float(dev.max()), float(dev.max() / scale), n))
+    return rows
+
+
+def compare_cli(args) -> int:
+    run = read_results(os.path.join(args.run_dir, "results.csv"))
+    ref = read_results(os.path.join(args.reference_dir, "results.csv"))
+    rows = compare_results(run, ref)
+    if not rows:
+        raise ValueError(f"{args.run_dir} and {args.reference_dir} share no result columns")
+    if args.json:
+        print(json.dumps([{"column": c, "max_abs": a, "max_rel": r, "samples": n} for c, a, r, n in rows]))
+    else:
+        print(f"{'column':20s} {'max |run - ref|':>16s} {'relative':>12s} {'samples':>8s}")
+        for c, a, r, n in rows:
+            print(f"{c:20s} {a:16.3e} {r:12.3e} {n:8d}")
+    return 0
