@@ -13,6 +13,7 @@ import os
 import shutil
 import tempfile
 from ctypes import byref
+from time import perf_counter
 
 from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
@@ -36,6 +37,35 @@ def _extracted(path: str) -> str:
         d = extract(path, unzipdir=tempfile.mkdtemp(prefix="fmu_"))
         _EXTRACTED[key] = d
     return d
+
+
+#: instance name -> message list of the live unit with that name
+_LOG_SINKS: dict = {}
+_CALLBACKS = []
+
+
+def _log(component, instance, status, category, message):
+    name = instance.decode("utf-8", "replace") if instance else ""
+    text = message.decode("utf-8", "replace") if message else ""
+    label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
+    _LOG_SINKS.setdefault(name, []).append(f"[{label}] {text}")
+
+
+def _shared_callbacks():
+    """One callback structure for all units: fmpy's logger proxy (which formats the variadic
+    message) keeps a single target, so messages are dispatched by instance name."""
+    if not _CALLBACKS:
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(_log)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        try:
+            from fmpy.logging import addLoggerProxy
+            addLoggerProxy(byref(cb))
+        except Exception:  # noqa: BLE001 - messages then arrive unformatted
+            pass
+        _CALLBACKS.append(cb)
+    return _CALLBACKS[0]
 
 
 @atexit.register
@@ -82,9 +112,12 @@ class FmuUnit:
         self.vr = {n: v.valueReference for n, v in self.variables.items()}
         self.causality = {n: v.causality for n, v in self.variables.items()}
         self.messages = []
+        self.call_time = 0.0  # seconds spent inside FMI calls (for the master's overhead figure)
+        self.calls = 0
         self._unzip = _extracted(self.path)
         self.time = 0.0
-        self._callbacks = self._make_callbacks()
+        _LOG_SINKS[name] = self.messages
+        self._callbacks = _shared_callbacks()
         cs = self.md.coSimulation
         if cs is None:
             raise ValueError(f"{self.path} is not a co-simulation FMU")
@@ -98,30 +131,16 @@ class FmuUnit:
         self._alive = True
 
     # ------------------------------------------------------------- plumbing
-    def _make_callbacks(self):
-        def log(component, instance, status, category, message):
-            text = message.decode("utf-8", "replace") if message else ""
-            label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
-            self.messages.append(f"[{label}] {text}")
-
-        cb = fmi2CallbackFunctions()
-        cb.logger = fmi2CallbackLoggerTYPE(log)
-        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        self._log_fn = log
-        try:
-            from fmpy.logging import addLoggerProxy
-            addLoggerProxy(byref(cb))
-        except Exception:  # noqa: BLE001 - messages then arrive unformatted
-            pass
-        return cb
-
     def _call(self, call: str, fn, *args):
+        t0 = perf_counter()
         try:
             return fn(*args)
         except FMICallException as exc:
             status = str(exc).split("(")[-1].rstrip(").") if "(" in str(exc) else "error"
             raise FmuCallError(self.name, call, self.time, status, self.messages) from exc
+        finally:
+            self.call_time += perf_counter() - t0
+            self.calls += 1
 
     def ref(self, name: str) -> int:
         try:
