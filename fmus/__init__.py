@@ -12,4 +12,12 @@ reference   monolithic reference simulation
 
 The model modules import numpy and scipy only; FMI lives in the ``slave`` modules.
 """
+import os as _os
+
+# Single-threaded BLAS, set before numpy is first imported (setdefault: a user's choice wins).
+# The matrices here are small (threads bring nothing; measured), and with OpenBLAS worker
+# threads alive a process that had loaded pythonfmu FMUs aborted at exit with a corrupted
+# heap in about one run in twelve (seen here; 0 in 80 runs single-threaded).
+_os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 __version__ = "0.1.0"

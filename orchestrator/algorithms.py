@@ -39,14 +39,20 @@ class AlgorithmError(RuntimeError):
 class Coupling:
     """The interface of a system: unknown held inputs, coupled outputs, sources, residual.
 
+    Unknowns U are the inputs driven by bonds and constraints; Y are the outputs
+    that bonds, constraints and sources refer to. ``watch`` adds variables (recorded
+    ones, unit energies) that are read in the same fmi2GetReal call as Y after
+    every unit step, into the vector Z, so observers need no FMI call of their own.
+
     Parameters
     ----------
     spec : SystemSpec
     units : dict
         name -> :class:`orchestrator.fmu.FmuUnit` (initialised).
+    watch : sequence of Port
     """
 
-    def __init__(self, spec: SystemSpec, units: dict):
+    def __init__(self, spec: SystemSpec, units: dict, watch=()):
         self.spec = spec
         self.units = units
         unknowns = []
@@ -61,76 +67,112 @@ class Coupling:
             outs += [b.a_out, b.b_out]
         for c in spec.constraints:
             outs += list(c.outputs)
-        for s in spec.sources:
-            outs.append(s.conjugate)
+        for src in spec.sources:
+            outs.append(src.conjugate)
         self.outputs = list(dict.fromkeys(outs))
         self.oidx = {p: i for i, p in enumerate(self.outputs)}
         self.sources = spec.sources
-        # per unit: value references of its unknown inputs, its source-only inputs and its coupled outputs
+        self.watch = list(dict.fromkeys(watch))
+        self.widx = {p: i for i, p in enumerate(self.watch)}
+        self.Z = np.zeros(len(self.watch))
         self.unit_unknowns = {n: [i for i, p in enumerate(unknowns) if p.unit == n] for n in units}
         self.unit_outputs = {n: [i for i, p in enumerate(self.outputs) if p.unit == n] for n in units}
-        self.in_refs = {n: [units[n].ref(unknowns[i].var) for i in self.unit_unknowns[n]] for n in units}
-        self.out_refs = {n: [units[n].ref(self.outputs[i].var) for i in self.unit_outputs[n]] for n in units}
+        self.unit_watch = {n: [i for i, p in enumerate(self.watch) if p.unit == n] for n in units}
+        self.read_io = {n: units[n].real_io([units[n].ref(self.outputs[i].var) for i in self.unit_outputs[n]]
+                                            + [units[n].ref(self.watch[i].var) for i in self.unit_watch[n]])
+                        for n in units}
         src_only = {}
-        for s in spec.sources:
-            if s.input not in self.uidx:
-                src_only.setdefault(s.input, []).append(s)
+        for src in spec.sources:
+            if src.input not in self.uidx:
+                src_only.setdefault(src.input, []).append(src)
         self.source_only = src_only
-        self.src_refs = {n: [(units[n].ref(p.var), srcs) for p, srcs in src_only.items() if p.unit == n] for n in units}
+        self.src_only_of = {n: [(p, srcs) for p, srcs in src_only.items() if p.unit == n] for n in units}
+        self.set_io = {n: units[n].real_io([units[n].ref(unknowns[i].var) for i in self.unit_unknowns[n]]
+                                           + [units[n].ref(p.var) for p, _ in self.src_only_of[n]]) for n in units}
+        self._uu = {n: np.array(self.unit_unknowns[n], dtype=int) for n in units}
+        self._uo = {n: np.array(self.unit_outputs[n], dtype=int) for n in units}
+        self._uw = {n: np.array(self.unit_watch[n], dtype=int) for n in units}
         self.constraints_of = {n: [c for c in spec.constraints if c.inputs[0].unit == n] for n in units}
-        # residual as an affine map: r = Ru @ U + Ry @ (Y0 + Y1)/2 + Rc @ Y1 - rhs(t)
+        self.constraint_index = {}
+        for n, cons in self.constraints_of.items():
+            if cons:
+                cin = [self.uidx[p] for c in cons for p in c.inputs]
+                cout = [self.oidx[p] for c in cons for p in c.outputs]
+                target = np.array([v for c in cons for v in c.values], dtype=float)
+                rows = [self.unit_outputs[n].index(o) for o in cout]
+                cols = [self.unit_unknowns[n].index(i) for i in cin]
+                self.constraint_index[n] = (np.array(cin), np.array(cout), target, np.ix_(rows, cols))
+        self.sources_on = {p: [src for src in spec.sources if src.input == p] for p in unknowns}
+        # bonds: U_bond = P @ Y + sources; constraints: Rc @ Y1 = values
         nu, ny = len(unknowns), len(self.outputs)
-        Ru = np.zeros((nu, nu))
-        Ry = np.zeros((nu, ny))
+        P = np.zeros((nu, ny))
         Rc = np.zeros((nu, ny))
         row = 0
         for b in spec.bonds:
-            Ru[row, self.uidx[b.a_in]] = 1.0
-            Ry[row, self.oidx[b.b_out]] = -b.sign
-            Ru[row + 1, self.uidx[b.b_in]] = 1.0
-            Ry[row + 1, self.oidx[b.a_out]] = b.sign
+            P[self.uidx[b.a_in], self.oidx[b.b_out]] = b.sign
+            P[self.uidx[b.b_in], self.oidx[b.a_out]] = -b.sign
             row += 2
-        self.constraint_rows = []
+        self.bond_mask = np.zeros(nu, dtype=bool)
+        self.bond_mask[:row] = True
         self.constraint_values = np.zeros(nu)
         for c in spec.constraints:
             for o, v in zip(c.outputs, c.values):
                 Rc[row, self.oidx[o]] = 1.0
                 self.constraint_values[row] = v
-                self.constraint_rows.append(row)
                 row += 1
-        self.Ru, self.Ry, self.Rc = Ru, Ry, Rc
-        self.bond_rows = np.arange(2 * len(spec.bonds))
+        self.P, self.Rc = P, Rc
+        # residual r = Ru U + Ry (Y0 + Y1)/2 + Rc Y1 - rhs(t)
+        self.Ru = np.diag(self.bond_mask.astype(float))
+        self.Ry = -P
+        # energy bookkeeping: bond port indices, source conjugates
+        self.bond_a = (np.array([self.uidx[b.a_in] for b in spec.bonds], dtype=int),
+                       np.array([self.oidx[b.a_out] for b in spec.bonds], dtype=int))
+        self.bond_b = (np.array([self.uidx[b.b_in] for b in spec.bonds], dtype=int),
+                       np.array([self.oidx[b.b_out] for b in spec.bonds], dtype=int))
+        self.source_conj = np.array([self.oidx[src.conjugate] for src in spec.sources], dtype=int)
+        self._src_t = None
 
     # ---------------------------------------------------------------- values
-    def source_value(self, port: Port, t: float) -> float:
-        return float(sum(s(t) for s in self.sources if s.input == port))
+    def source_values(self, t: float) -> np.ndarray:
+        """Every source's value held over the step that starts at t."""
+        if self._src_t is None or self._src_t[0] != t:
+            self._src_t = (t, np.array([src(t) for src in self.sources]))
+        return self._src_t[1]
+
+    def sources_on_unknowns(self, t: float) -> np.ndarray:
+        """Sum of the sources on each unknown input at t (cached for the last t)."""
+        cache = getattr(self, "_sou", None)
+        if cache is not None and cache[0] == t:
+            return cache[1]
+        S = np.zeros(len(self.unknowns))
+        vals = self.source_values(t)
+        for j, src in enumerate(self.sources):
+            i = self.uidx.get(src.input)
+            if i is not None:
+                S[i] += vals[j]
+        self._sou = (t, S)
+        return S
 
     def rhs(self, t: float) -> np.ndarray:
         """Sources on the bonded inputs, and the constraint values."""
-        r = self.constraint_values.copy()
-        row = 0
-        for b in self.spec.bonds:
-            r[row] += self.source_value(b.a_in, t)
-            r[row + 1] += self.source_value(b.b_in, t)
-            row += 2
-        return r
+        return self.constraint_values + self.sources_on_unknowns(t)
 
     def residual(self, U, Y0, Y1, t) -> np.ndarray:
         return self.Ru @ U + self.Ry @ (0.5 * (Y0 + Y1)) + self.Rc @ Y1 - self.rhs(t)
 
     def explicit_inputs(self, U, Y, t) -> np.ndarray:
         """Bond inputs from outputs Y (Jacobi prediction); constraint inputs kept from U."""
-        U = U.copy()
-        for b in self.spec.bonds:
-            U[self.uidx[b.a_in]] = b.sign * Y[self.oidx[b.b_out]] + self.source_value(b.a_in, t)
-            U[self.uidx[b.b_in]] = -b.sign * Y[self.oidx[b.a_out]] + self.source_value(b.b_in, t)
-        return U
+        return np.where(self.bond_mask, self.P @ Y + self.sources_on_unknowns(t), U)
 
     # ------------------------------------------------------------ unit calls
     def read_outputs(self, name: str, Y: np.ndarray) -> None:
-        idx = self.unit_outputs[name]
-        if idx:
-            Y[idx] = self.units[name].get_real(self.out_refs[name])
+        """One fmi2GetReal for the unit's coupled outputs (into Y) and watched variables (into Z)."""
+        io = self.read_io[name]
+        if io.n:
+            vals = self.units[name].read(io)
+            k = len(self._uo[name])
+            Y[self._uo[name]] = vals[:k]
+            self.Z[self._uw[name]] = vals[k:]
 
     def read_all(self) -> np.ndarray:
         Y = np.zeros(len(self.outputs))
@@ -141,13 +183,14 @@ class Coupling:
     def step_unit(self, name: str, t: float, h: float, U: np.ndarray, Y1: np.ndarray) -> None:
         """Set the unit's held inputs (unknowns from U, sources at t), step it, read its outputs into Y1."""
         unit = self.units[name]
-        refs = list(self.in_refs[name])
-        vals = [float(U[i]) for i in self.unit_unknowns[name]]
-        for ref, srcs in self.src_refs[name]:
-            refs.append(ref)
-            vals.append(float(sum(s(t) for s in srcs)))
-        if refs:
-            unit.set_real(refs, vals)
+        io = self.set_io[name]
+        if io.n:
+            if self.src_only_of[name]:
+                vals = np.concatenate([U[self._uu[name]], [sum(src(t) for src in srcs)
+                                                           for _, srcs in self.src_only_of[name]]])
+            else:
+                vals = U[self._uu[name]]
+            unit.write(io, vals)
         unit.do_step(t, h)
         self.read_outputs(name, Y1)
 
@@ -171,6 +214,7 @@ class CouplingAlgorithm:
         self.U = np.zeros(len(coupling.unknowns))
         self.Y = None
         self._sens = {}
+        self._sens_inv = {}
         self.stats = {"probes": 0, "corrections": 0, "jacobian_refreshes": 0, "rollbacks": 0}
 
     def initialize(self, t0: float) -> None:
@@ -203,8 +247,13 @@ class CouplingAlgorithm:
         for n, s in states.items():
             self.c.units[n].free_state(s)
 
-    def _scale(self, *arrays) -> float:
-        return max([1.0] + [float(np.abs(a).max()) for a in arrays if a is not None and a.size])
+    @staticmethod
+    def _scale(*arrays) -> float:
+        m = 1.0
+        for a in arrays:
+            if a.size:
+                m = max(m, float(np.abs(a).max()))
+        return m
 
     def _unit_sensitivity(self, name, t, h, U, Y1, state):
         """d(outputs of unit)/d(its unknown inputs) over a step of h, by probing with rollback (cached per h)."""
@@ -235,20 +284,18 @@ class CouplingAlgorithm:
             return
         unit = self.c.units[name]
         state = unit.get_state()
+        cin, cout, target, block = self.c.constraint_index[name]
         try:
             self.c.step_unit(name, t, h, U, Y1)
-            cin = [self.c.uidx[p] for c in cons for p in c.inputs]
-            cout = [self.c.oidx[p] for c in cons for p in c.outputs]
-            target = np.array([v for c in cons for v in c.values])
             miss = Y1[cout] - target
             for attempt in range(3):
                 if np.abs(miss).max() <= self.tol * self._scale(Y1[cout], U[cin]):
                     return
-                D = self._unit_sensitivity(name, t, h, U, Y1, state)
-                idx_u = self.c.unit_unknowns[name]
-                idx_y = self.c.unit_outputs[name]
-                S = D[np.ix_([idx_y.index(o) for o in cout], [idx_u.index(i) for i in cin])]
-                U[cin] -= np.linalg.solve(S, miss)
+                Sinv = self._sens_inv.get((name, h))
+                if Sinv is None:
+                    Sinv = np.linalg.inv(self._unit_sensitivity(name, t, h, U, Y1, state)[block])
+                    self._sens_inv[(name, h)] = Sinv
+                U[cin] -= Sinv @ miss
                 unit.set_state(state, t)
                 self.stats["rollbacks"] += 1
                 self.c.step_unit(name, t, h, U, Y1)
@@ -256,6 +303,7 @@ class CouplingAlgorithm:
                 miss = Y1[cout] - target
                 if attempt == 1:
                     self._sens.pop((name, h), None)
+                    self._sens_inv.pop((name, h), None)
             raise AlgorithmError(f"constraint of unit '{name}' not met at t = {t + h:.10g}: residual "
                                  f"{np.abs(miss).max():.3e}")
         finally:
@@ -339,6 +387,7 @@ class Implicit(CouplingAlgorithm):
                     self._jac.pop(h, None)
                     for name in c.units:
                         self._sens.pop((name, h), None)
+                        self._sens_inv.pop((name, h), None)
                 J = self._jacobian(t, h, U, Y1, states)
                 U = U - np.linalg.solve(J, r)
                 self._restore(states, t)

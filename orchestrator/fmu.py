@@ -12,9 +12,10 @@ import atexit
 import os
 import shutil
 import tempfile
-from ctypes import byref
+from ctypes import byref, c_double, c_uint
 from time import perf_counter
 
+import numpy as np
 from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Slave, calloc, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
@@ -129,6 +130,10 @@ class FmuUnit:
         except Exception as exc:
             raise FmuCallError(name, "fmi2Instantiate", 0.0, "error", self.messages) from exc
         self._alive = True
+        # fmpy's loaded FMI functions, called without its per-call wrapper on the hot path
+        self._fast_get = self._raw("fmi2GetReal")
+        self._fast_set = self._raw("fmi2SetReal")
+        self._fast_step = self._raw("fmi2DoStep")
 
     # ------------------------------------------------------------- plumbing
     def _call(self, call: str, fn, *args):
@@ -138,6 +143,50 @@ class FmuUnit:
         except FMICallException as exc:
             status = str(exc).split("(")[-1].rstrip(").") if "(" in str(exc) else "error"
             raise FmuCallError(self.name, call, self.time, status, self.messages) from exc
+        finally:
+            self.call_time += perf_counter() - t0
+            self.calls += 1
+
+    # ---------------------------------------------------- hot-path I/O (preallocated)
+    def real_io(self, refs) -> "RealIO":
+        """Preallocated buffers for repeated get/set of a fixed list of value references."""
+        return RealIO(refs)
+
+    def _raw(self, fname: str):
+        fns = getattr(self.fmu, "_functions", None)
+        return fns.get(fname) if fns else None
+
+    def _check(self, call: str, status: int):
+        if status > 1:
+            label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
+            raise FmuCallError(self.name, call, self.time, label, self.messages)
+
+    def read(self, io: "RealIO") -> np.ndarray:
+        """fmi2GetReal into io's buffer; returns a copy as a float array."""
+        if io.n == 0:
+            return io.arr.copy()
+        t0 = perf_counter()
+        try:
+            if self._fast_get is not None:
+                self._check("fmi2GetReal", self._fast_get(self.fmu.component, io.vr, io.n, io.buf))
+            else:
+                io.arr[:] = self.get_real(io.refs)
+        finally:
+            self.call_time += perf_counter() - t0
+            self.calls += 1
+        return io.arr.copy()
+
+    def write(self, io: "RealIO", values) -> None:
+        """fmi2SetReal of ``values`` (same order as io's references)."""
+        if io.n == 0:
+            return
+        io.arr[:] = values
+        t0 = perf_counter()
+        try:
+            if self._fast_set is not None:
+                self._check("fmi2SetReal", self._fast_set(self.fmu.component, io.vr, io.n, io.buf))
+            else:
+                self.set_real(io.refs, list(io.arr))
         finally:
             self.call_time += perf_counter() - t0
             self.calls += 1
@@ -191,7 +240,15 @@ class FmuUnit:
         return value.decode("utf-8") if isinstance(value, bytes) else value
 
     def do_step(self, t: float, h: float):
-        self._call("fmi2DoStep", self.fmu.doStep, t, h)
+        if self._fast_step is not None:
+            t0 = perf_counter()
+            try:
+                self._check("fmi2DoStep", self._fast_step(self.fmu.component, t, h, 1))
+            finally:
+                self.call_time += perf_counter() - t0
+                self.calls += 1
+        else:
+            self._call("fmi2DoStep", self.fmu.doStep, t, h)
         self.time = t + h
 
     def get_state(self):
@@ -219,7 +276,10 @@ class FmuUnit:
             except Exception:  # noqa: BLE001 - a failed unit may refuse to terminate
                 pass
             try:
-                self.fmu.freeInstance()
+                # fmi2FreeInstance only: unloading pythonfmu's shared library while the embedded
+                # interpreter still holds objects made by it corrupted the heap at process exit
+                # (seen here about one run in six), so the library stays loaded until exit.
+                self.fmu.fmi2FreeInstance(self.fmu.component)
             except Exception:  # noqa: BLE001
                 pass
 
@@ -228,3 +288,14 @@ class FmuUnit:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class RealIO:
+    """Value references and a reusable ctypes buffer for one fmi2GetReal/fmi2SetReal list."""
+
+    def __init__(self, refs):
+        self.refs = [int(r) for r in refs]
+        self.n = len(self.refs)
+        self.vr = (c_uint * self.n)(*self.refs)
+        self.buf = (c_double * self.n)()
+        self.arr = np.ctypeslib.as_array(self.buf) if self.n else np.zeros(0)

@@ -144,12 +144,15 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
             units[name] = FmuUnit(paths[name], name)
         for name, u in spec.units.items():
             units[name].initialize(0.0, u.parameters)
-        coupling = Coupling(spec, units)
+        coupling = Coupling(spec, units, watch=record + EnergyMonitor.watched(units))
         alg = make_algorithm(algorithm, coupling)
         alg.initialize(0.0)
-        recorder = Recorder(os.path.join(out, "results.csv"), units, record, every=record_every)
+        recorder = Recorder(os.path.join(out, "results.csv"), coupling, record, every=record_every)
         recorder.sample(0.0)
         monitor = EnergyMonitor(coupling, units)
+        loop_start = _time.perf_counter()
+        loop_fmi0 = sum(u.call_time for u in units.values())
+        loop_calls0 = sum(u.calls for u in units.values())
         last = [started]
         for k in range(steps):
             t = k * h
@@ -167,11 +170,18 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
             print("", file=sys.stderr)
         if recorder is not None:
             recorder.close()
+        loop_end = _time.perf_counter()
+        fmi_time = sum(u.call_time for u in units.values())
+        fmi_calls = sum(u.calls for u in units.values())
         for u in units.values():
             u.close()
     wall = _time.perf_counter() - started
     extra = {"algorithm": algorithm, "step_size": h, "stop_time": stop, "steps_done": k, "complete": error is None,
-             "wall_time_s": wall, "stats": alg.stats if alg else {}}
+             "wall_time_s": wall, "fmi_call_time_s": fmi_time, "fmi_calls": fmi_calls,
+             "loop_time_s": (loop_end - loop_start) if "loop_start" in locals() else None,
+             "loop_fmi_call_time_s": (fmi_time - loop_fmi0) if "loop_fmi0" in locals() else None,
+             "loop_fmi_calls": (fmi_calls - loop_calls0) if "loop_calls0" in locals() else None,
+             "stats": alg.stats if alg else {}}
     if error is not None:
         extra["error"] = str(error)
         extra["stopped_at"] = k * h

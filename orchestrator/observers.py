@@ -17,7 +17,6 @@ Energy monitor, per step of size h with held inputs and averaged outputs
 """
 from __future__ import annotations
 
-import csv
 import json
 import os
 
@@ -26,32 +25,40 @@ import numpy as np
 __all__ = ["Recorder", "EnergyMonitor"]
 
 
-class Recorder:
-    """Time series of chosen variables, written to CSV row by row as the run goes."""
+ENERGY_VARS = ("H", "E_in", "E_diss")
 
-    def __init__(self, path: str, units: dict, ports, every: int = 1):
+
+class Recorder:
+    """Time series of chosen variables, written to CSV in chunks as the run goes.
+
+    The values come from the coupling's watched vector Z (read in the same FMI
+    call as the coupled outputs); rows are flushed every ``chunk`` samples and on
+    :meth:`close`, so a failed run keeps everything it computed.
+    """
+
+    def __init__(self, path: str, coupling, ports, every: int = 1, chunk: int = 500):
         self.path = path
-        self.units = units
+        self.c = coupling
         self.ports = list(ports)
+        self.idx = np.array([coupling.widx[p] for p in self.ports], dtype=int)
         self.every = max(1, int(every))
-        self.by_unit = {}
-        for j, p in enumerate(self.ports):
-            self.by_unit.setdefault(p.unit, []).append((j, units[p.unit].ref(p.var)))
+        self.chunk = int(chunk)
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         self._f = open(path, "w", newline="")
-        self._w = csv.writer(self._f)
-        self._w.writerow(["time"] + [str(p) for p in self.ports])
+        self._f.write(",".join(["time"] + [str(p) for p in self.ports]) + "\n")
+        self._buf = []
         self.rows = 0
 
     def sample(self, t: float) -> None:
-        row = [0.0] * len(self.ports)
-        for name, items in self.by_unit.items():
-            vals = self.units[name].get_real([r for _, r in items])
-            for (j, _), v in zip(items, vals):
-                row[j] = v
-        self._w.writerow([repr(float(t))] + [repr(float(v)) for v in row])
+        self._buf.append(np.concatenate([[t], self.c.Z[self.idx]]))
         self.rows += 1
-        if self.rows % 200 == 0:
+        if len(self._buf) >= self.chunk:
+            self._flush()
+
+    def _flush(self):
+        if self._buf:
+            np.savetxt(self._f, np.array(self._buf), delimiter=",", fmt="%.17g")
+            self._buf = []
             self._f.flush()
 
     def step_complete(self, k, t1, h, U, Y0, Y1):
@@ -60,75 +67,120 @@ class Recorder:
 
     def close(self):
         if not self._f.closed:
-            self._f.flush()
+            self._flush()
             self._f.close()
 
 
 class EnergyMonitor:
-    """Per-bond energy residuals, external supply, constraint work and unit energies (see module docstring)."""
+    """Per-bond energy residuals, external supply, constraint work and unit energies (see module docstring).
 
-    def __init__(self, coupling, units: dict):
+    Each step only stores the held inputs, the coupled outputs and the unit
+    energies; the bookkeeping is computed vectorised over blocks of steps (on
+    :meth:`report`, and every ``block`` steps), which keeps the per-step cost of
+    the monitor to a few array copies.
+    """
+
+    def __init__(self, coupling, units: dict, block: int = 2000):
+        from .system import Port
+
         self.c = coupling
-        self.units = units
-        self.energy_units = {n: [u.ref(v) for v in ("H", "E_in", "E_diss")] for n, u in units.items()
-                             if all(v in u.vr for v in ("H", "E_in", "E_diss"))}
+        names = [n for n, u in units.items() if all(v in u.vr for v in ENERGY_VARS)]
+        self.energy_units = names
+        self.eidx = np.array([[coupling.widx[Port(n, v)] for v in ENERGY_VARS] for n in names], dtype=int).reshape(-1, 3)
         spec = coupling.spec
         self.bond_names = [b.name for b in spec.bonds]
-        self.bond_residual = np.zeros(len(spec.bonds))
-        self.bond_abs = np.zeros(len(spec.bonds))
-        self.bond_residual_max_step = np.zeros(len(spec.bonds))
+        nb = len(spec.bonds)
+        self.bond_residual = np.zeros(nb)
+        self.bond_abs = np.zeros(nb)
+        self.bond_residual_max_step = np.zeros(nb)
         self.E_ext = 0.0
         self.constraint_work = 0.0
         self.max_constraint_violation = 0.0
-        self.H0 = self._unit_energies()[:, 0].copy() if self.energy_units else np.zeros(0)
+        self.cons = [(np.array([coupling.uidx[i] for i in con.inputs]), np.array([coupling.oidx[o] for o in con.outputs]),
+                      np.array(con.values, dtype=float), con.power_sign) for con in spec.constraints]
+        # sources as a matrix: S_unknowns(t) = M_u @ values(t)
+        ns, nu = len(coupling.sources), len(coupling.unknowns)
+        self.Mu = np.zeros((nu, ns))
+        for j, src in enumerate(coupling.sources):
+            i = coupling.uidx.get(src.input)
+            if i is not None:
+                self.Mu[i, j] = 1.0
+        self.H0 = coupling.Z[self.eidx[:, 0]].copy()
         self.history = {"time": [0.0], "H": [float(self.H0.sum())], "E_ext": [0.0], "E_diss": [0.0],
                         "bond_residual": [0.0], "total_residual": [0.0]}
         self.energy_scale = max(1e-300, float(np.abs(self.H0).sum()))
         self.steps = 0
+        self._last = coupling.Z[self.eidx].copy()
+        self.block = int(block)
+        self._buf = {"t1": [], "h": [], "U": [], "Y0": [], "Y1": [], "E": []}
 
-    def _unit_energies(self) -> np.ndarray:
-        return np.array([self.units[n].get_real(refs) for n, refs in self.energy_units.items()])
+    @staticmethod
+    def watched(units: dict):
+        """The variables the monitor needs watched: H, E_in, E_diss of every unit that has them."""
+        from .system import Port
+
+        return [Port(n, v) for n, u in units.items() if all(x in u.vr for x in ENERGY_VARS) for v in ENERGY_VARS]
 
     def step_complete(self, k, t1, h, U, Y0, Y1):
-        c = self.c
-        t0 = t1 - h
-        Ybar = 0.5 * (Y0 + Y1)
-        for i, b in enumerate(c.spec.bonds):
-            ua, ub = U[c.uidx[b.a_in]], U[c.uidx[b.b_in]]
-            ya, yb = Ybar[c.oidx[b.a_out]], Ybar[c.oidx[b.b_out]]
-            ra, rb = c.source_value(b.a_in, t0), c.source_value(b.b_in, t0)
-            dE = h * (ya * (ua - ra) + yb * (ub - rb))
-            self.bond_residual[i] += dE
-            self.bond_abs[i] += abs(dE)
-            self.bond_residual_max_step[i] = max(self.bond_residual_max_step[i], abs(dE))
-        for s in c.sources:
-            self.E_ext += h * Ybar[c.oidx[s.conjugate]] * s(t0)
-        for con in c.spec.constraints:
-            w = sum(U[c.uidx[i]] * Ybar[c.oidx[o]] for i, o in zip(con.inputs, con.outputs))
-            self.constraint_work += h * con.power_sign * w
-            viol = max(abs(Y1[c.oidx[o]] - v) for o, v in zip(con.outputs, con.values))
-            self.max_constraint_violation = max(self.max_constraint_violation, float(viol))
+        b = self._buf
+        b["t1"].append(t1)
+        b["h"].append(h)
+        b["U"].append(U.copy())
+        b["Y0"].append(Y0)
+        b["Y1"].append(Y1.copy())
+        b["E"].append(self.c.Z[self.eidx])
         self.steps += 1
-        E = self._unit_energies() if self.energy_units else np.zeros((0, 3))
-        H = float(E[:, 0].sum()) if E.size else 0.0
-        Ed = float(E[:, 2].sum()) if E.size else 0.0
-        total = (H - float(self.H0.sum())) + Ed - self.E_ext
-        self.energy_scale = max(self.energy_scale, abs(H), abs(self.E_ext), abs(Ed))
-        h_ = self.history
-        h_["time"].append(t1)
-        h_["H"].append(H)
-        h_["E_ext"].append(self.E_ext)
-        h_["E_diss"].append(Ed)
-        h_["bond_residual"].append(float(self.bond_residual.sum()))
-        h_["total_residual"].append(total)
-        self._last = E
+        if len(b["t1"]) >= self.block:
+            self._process()
+
+    def _process(self):
+        b = self._buf
+        if not b["t1"]:
+            return
+        c = self.c
+        t1 = np.array(b["t1"])
+        h = np.array(b["h"])
+        t0 = t1 - h
+        U = np.array(b["U"])
+        Ybar = 0.5 * (np.array(b["Y0"]) + np.array(b["Y1"]))
+        Y1 = np.array(b["Y1"])
+        E = np.array(b["E"]).reshape(len(t1), -1, 3)
+        V = np.column_stack([src.values(t0) for src in c.sources]) if c.sources else np.zeros((len(t1), 0))
+        S = V @ self.Mu.T
+        (ia, oa), (ib, ob) = c.bond_a, c.bond_b
+        dE = h[:, None] * (Ybar[:, oa] * (U[:, ia] - S[:, ia]) + Ybar[:, ob] * (U[:, ib] - S[:, ib]))
+        cum_bond = self.bond_residual.sum() + np.cumsum(dE.sum(axis=1))
+        self.bond_residual += dE.sum(axis=0)
+        self.bond_abs += np.abs(dE).sum(axis=0)
+        if dE.size:
+            np.maximum(self.bond_residual_max_step, np.abs(dE).max(axis=0), out=self.bond_residual_max_step)
+        ext = h * (Ybar[:, c.source_conj] * V).sum(axis=1) if c.sources else np.zeros(len(t1))
+        E_ext = self.E_ext + np.cumsum(ext)
+        self.E_ext = float(E_ext[-1])
+        for ins, outs, vals, sign in self.cons:
+            self.constraint_work += float(sign * (h * (U[:, ins] * Ybar[:, outs]).sum(axis=1)).sum())
+            self.max_constraint_violation = max(self.max_constraint_violation, float(np.abs(Y1[:, outs] - vals).max()))
+        Hs = E[:, :, 0].sum(axis=1)
+        Ed = E[:, :, 2].sum(axis=1)
+        total = (Hs - float(self.H0.sum())) + Ed - E_ext
+        self.energy_scale = max(self.energy_scale, float(np.abs(Hs).max()), float(np.abs(E_ext).max()),
+                                float(np.abs(Ed).max()))
+        hist = self.history
+        hist["time"] += t1.tolist()
+        hist["H"] += Hs.tolist()
+        hist["E_ext"] += E_ext.tolist()
+        hist["E_diss"] += Ed.tolist()
+        hist["bond_residual"] += cum_bond.tolist()
+        hist["total_residual"] += total.tolist()
+        self._last = E[-1]
+        self._buf = {k: [] for k in b}
 
     def report(self) -> dict:
+        self._process()
         units = {}
-        if self.energy_units and self.steps:
-            for (n, _), row, H0 in zip(self.energy_units.items(), self._last, self.H0):
-                units[n] = {"H": float(row[0]), "H0": float(H0), "E_in": float(row[1]), "E_diss": float(row[2]),
-                            "balance_residual": float(row[0] - H0 - (row[1] - row[2]))}
+        for n, row, H0 in zip(self.energy_units, self._last, self.H0):
+            units[n] = {"H": float(row[0]), "H0": float(H0), "E_in": float(row[1]), "E_diss": float(row[2]),
+                        "balance_residual": float(row[0] - H0 - (row[1] - row[2]))}
         tot = np.asarray(self.history["total_residual"])
         return {
             "bonds": {n: float(v) for n, v in zip(self.bond_names, self.bond_residual)},

@@ -94,6 +94,18 @@ class Source:
             return self.value if t >= self.start - 1e-12 else 0.0
         return self.value * math.sin(2 * math.pi * self.frequency * t) if t >= self.start else 0.0
 
+    def values(self, t):
+        """Vectorised :meth:`__call__` over an array of step start times."""
+        import numpy as np
+
+        t = np.asarray(t, dtype=float)
+        if self.kind == "constant":
+            return np.full(t.shape, self.value)
+        if self.kind == "step":
+            return np.where(t >= self.start - 1e-12, self.value, 0.0)
+        with np.errstate(invalid="ignore"):
+            return np.where(t >= self.start, self.value * np.sin(2 * np.pi * self.frequency * t), 0.0)
+
 
 @dataclass
 class Constraint:
