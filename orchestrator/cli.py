@@ -127,6 +127,9 @@ def cmd_build(args) -> int:
     from .build import build_fmus
 
     params = _params(args)
+    n = 4 * params.N
+    if not (1 <= args.order < n):
+        raise CliError(f"--order must be an integer with 1 <= order < {n} (the design-state dimension 4N); got {args.order}")
     results = build_fmus(params, args.order, args.out, state_weight=args.state_weight,
                          input_weight=args.input_weight, passivity=args.passivity, force=args.force)
     for name, (path, rebuilt) in results.items():

@@ -1,0 +1,55 @@
+"""The build command: only what changed is rebuilt; parameters and fingerprints are recorded; errors are clear."""
+import json
+import zipfile
+
+import pytest
+
+from fmus.controller.model import ControllerFileError, controller_from_dict
+from fmus.parameters import PlantParameters
+from orchestrator.build import BuildError, build_fmus
+from orchestrator.cli import main
+
+
+def test_rebuilds_only_what_changed(tmp_path):
+    out = str(tmp_path / "f")
+    first = build_fmus(PlantParameters(), 4, out, names=["Object", "Controller"])
+    assert all(rebuilt for _, rebuilt in first.values())
+    again = build_fmus(PlantParameters(), 4, out, names=["Object", "Controller"])
+    assert not any(rebuilt for _, rebuilt in again.values())
+    other_order = build_fmus(PlantParameters(), 3, out, names=["Object", "Controller"])
+    assert other_order["Controller"][1] and not other_order["Object"][1]
+    changed = build_fmus(PlantParameters(k1=2.0), 3, out, names=["Object"])
+    assert changed["Object"][1]
+    with zipfile.ZipFile(changed["Object"][0]) as z:
+        info = json.loads(z.read("resources/build_info.json"))
+    assert info["parameters"]["k1"] == 2.0 and info["fingerprint"] == PlantParameters(k1=2.0).fingerprint()
+    with zipfile.ZipFile(other_order["Controller"][0]) as z:
+        names = z.namelist()
+        info = json.loads(z.read("resources/build_info.json"))
+    assert "resources/fmus/ph.py" in names and "resources/fmus/controller/design.py" in names   # shared code bundled
+    assert len(info["controller"]["Jc"]) == 3 and info["controller"]["plant_fingerprint"] == PlantParameters().fingerprint()
+
+
+def test_non_passive_design_is_refused(tmp_path):
+    with pytest.raises(BuildError, match="not certified passive .* rebuild with --passivity enforce"):
+        build_fmus(PlantParameters(), 7, str(tmp_path / "g"), names=["Controller"])
+
+
+def test_cli_build_reports_errors(tmp_path, capsys):
+    assert main(["build", "--order", "7", "--out", str(tmp_path / "h")]) != 0
+    assert "not certified passive" in capsys.readouterr().err
+    assert main(["build", "--order", "0", "--out", str(tmp_path / "h")]) != 0
+
+
+def test_controller_description_validation():
+    good = {"Jc": [[0.0]], "Rc": [[1.0]], "Qc": [[1.0]], "Bc": [[1.0]],
+            "plant_parameters": PlantParameters().to_dict(), "plant_fingerprint": PlantParameters().fingerprint()}
+    sys_, params = controller_from_dict(good)
+    assert sys_.nstates == 1 and params == PlantParameters()
+    bad = dict(good, plant_fingerprint="deadbeef", Rc=[[-1.0]])
+    with pytest.raises(ControllerFileError, match="plant_fingerprint deadbeef does not match"):
+        controller_from_dict(bad)
+    with pytest.raises(ControllerFileError, match="missing key 'Jc'.*missing key 'Bc'"):
+        controller_from_dict({"Rc": [[1.0]], "Qc": [[1.0]], "plant_parameters": {}, "plant_fingerprint": ""})
+    with pytest.raises(ControllerFileError, match="R is not positive semidefinite"):
+        controller_from_dict(dict(good, Rc=[[-1.0]]))
