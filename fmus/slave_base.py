@@ -109,6 +109,20 @@ class PortHamiltonianSlave(Fmi2Slave):
         self.register_variable(String(name, causality=Fmi2Causality.local, variability=Fmi2Variability.constant,
                                       initial=Fmi2Initial.exact, description=description))
 
+    def add_plant_parameters(self, names):
+        """The plant parameters this FMU was built for (build info), its fingerprint as a constant,
+        and the named physical parameters as FMI parameters with units and ranges."""
+        from .parameters import PARAMETER_INFO, PlantParameters
+
+        p = PlantParameters.from_dict(self.build_info["parameters"]) if self.build_info else PlantParameters()
+        self.built = p
+        self.add_string_constant("plant_fingerprint", "fingerprint of the plant parameters this FMU was built for",
+                                 p.fingerprint())
+        for name in names:
+            unit, desc, zero_ok = PARAMETER_INFO[name]
+            self.add_real(name, "parameter", f"{desc} ({'>= 0' if zero_ok else '> 0'})", unit, getattr(p, name))
+        return p
+
     def add_energy_outputs(self):
         self.add_real("H", "output", "stored energy H = 1/2 x^T Q x at the end of the step", "J")
         self.add_real("E_in", "output", "energy supplied through all ports since the start, sum of h*y_mid^T*u "

@@ -37,7 +37,8 @@ def _add_plant_options(p: argparse.ArgumentParser) -> None:
                         "(each 0 <= A < B <= L; default: the paper's three intervals scaled by L)")
 
 
-def _params(args) -> PlantParameters:
+def _params(args, check_order: bool = False) -> PlantParameters:
+    """Plant parameters from --elements, --set and --actuators (and the --order range check)."""
     if args.elements < 1:
         raise CliError(f"--elements must be an integer >= 1; got {args.elements}")
     params = PlantParameters.from_assignments(args.set, N=args.elements)
@@ -49,6 +50,9 @@ def _params(args) -> PlantParameters:
         except ValueError:
             raise CliError(f"--actuators must look like A:B,A:B (numbers in metres); got {args.actuators!r}") from None
         params = params.with_updates(actuators=acts)
+    n = 4 * params.N
+    if check_order and not (1 <= args.order < n):
+        raise CliError(f"--order must be an integer with 1 <= order < {n} (the design-state dimension 4N); got {args.order}")
     return params
 
 
@@ -95,10 +99,7 @@ def cmd_reference(args) -> int:
 def cmd_design(args) -> int:
     from .reports import design_report, write_design_outputs
 
-    params = _params(args)
-    n = 4 * params.N
-    if not (1 <= args.order < n):
-        raise CliError(f"--order must be an integer with 1 <= order < {n} (the design-state dimension 4N); got {args.order}")
+    params = _params(args, check_order=True)
     report, d, plant = design_report(params, args.order, args.state_weight, args.input_weight,
                                      args.passivity, args.horizon)
     if args.out:
@@ -126,10 +127,7 @@ def cmd_design(args) -> int:
 def cmd_build(args) -> int:
     from .build import build_fmus
 
-    params = _params(args)
-    n = 4 * params.N
-    if not (1 <= args.order < n):
-        raise CliError(f"--order must be an integer with 1 <= order < {n} (the design-state dimension 4N); got {args.order}")
+    params = _params(args, check_order=True)
     results = build_fmus(params, args.order, args.out, state_weight=args.state_weight,
                          input_weight=args.input_weight, passivity=args.passivity, force=args.force)
     for name, (path, rebuilt) in results.items():

@@ -15,7 +15,7 @@ except ImportError:  # building from the source tree
 import numpy as np
 
 from fmus.beam.model import beam_model
-from fmus.parameters import PARAMETER_INFO, PlantParameters, range_problems
+from fmus.parameters import PlantParameters, range_problems
 from fmus.slave_base import POWER_NOTE, PortHamiltonianSlave
 
 BEAM_PARAMETERS = ("L", "rho", "I_rho", "EI", "K")
@@ -28,13 +28,7 @@ class BeamBase(PortHamiltonianSlave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        p = PlantParameters.from_dict(self.build_info["parameters"]) if self.build_info else PlantParameters()
-        self.built = p
-        self.add_string_constant("plant_fingerprint", "fingerprint of the plant parameters this FMU was built for",
-                                 p.fingerprint())
-        for name in BEAM_PARAMETERS:
-            unit, desc, _ = PARAMETER_INFO[name]
-            self.add_real(name, "parameter", f"{desc} (> 0)", unit, getattr(p, name))
+        p = self.add_plant_parameters(BEAM_PARAMETERS)
         self.add_integer_parameter("N", "number of beam elements (>= 1); 4N states", p.N)
         for i, (a, b) in enumerate(p.actuators, start=1):
             self.add_real(f"act_{i}_a", "parameter", f"start of torque actuator interval {i}, 0 <= a < b <= L", "m", a)

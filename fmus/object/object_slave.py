@@ -14,7 +14,7 @@ except ImportError:  # building from the source tree
 import numpy as np
 
 from fmus.object.model import object_model
-from fmus.parameters import PARAMETER_INFO, PlantParameters, range_problems
+from fmus.parameters import range_problems
 from fmus.slave_base import POWER_NOTE, PortHamiltonianSlave
 
 OBJECT_PARAMETERS = ("m_o", "m_I", "k1", "k2", "r1", "r2")
@@ -27,13 +27,7 @@ class Object(PortHamiltonianSlave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        p = PlantParameters.from_dict(self.build_info["parameters"]) if self.build_info else PlantParameters()
-        self.built = p
-        self.add_string_constant("plant_fingerprint", "fingerprint of the plant parameters this FMU was built for",
-                                 p.fingerprint())
-        for name in OBJECT_PARAMETERS:
-            unit, desc, zero_ok = PARAMETER_INFO[name]
-            self.add_real(name, "parameter", f"{desc} ({'>= 0' if zero_ok else '> 0'})", unit, getattr(p, name))
+        self.add_plant_parameters(OBJECT_PARAMETERS)
         self.add_real("q_1_0", "parameter", "initial translation", "m", 0.0)
         self.add_real("q_2_0", "parameter", "initial rotation", "rad", 0.0)
         self.add_real("p_1_0", "parameter", "initial translational momentum", "kg.m/s", 0.0)
