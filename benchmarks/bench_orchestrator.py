@@ -12,6 +12,7 @@ N = 10, 10^4 macro steps of 0.01 s. Prints, in one run:
 
 Run: python benchmarks/bench_orchestrator.py [steps]
 """
+import gc
 import os
 import sys
 import tempfile
@@ -29,22 +30,13 @@ def main(steps):
     h = 0.01
     T = steps * h
     tmp = tempfile.mkdtemp(prefix="bench_orch_")
-    per = {}
-    print(f"closed-loop scenario, N = 10, {steps} steps of {h} s")
-    for alg in ("jacobi", "gauss-seidel", "implicit"):
-        r = run_system(spec, os.path.join(tmp, alg), algorithm=alg, stop_time=T, step_size=h, progress=False)
-        e = r.energy
-        per[alg] = e["loop_time_s"] / steps
-        over = (e["loop_time_s"] - e["loop_fmi_call_time_s"]) / e["loop_fmi_call_time_s"]
-        print(f"  {alg:13s} {per[alg] * 1e6:8.1f} us/step   FMI calls {e['loop_fmi_calls'] / steps:5.1f}/step, "
-              f"{e['loop_fmi_call_time_s'] / steps * 1e6:7.1f} us/step inside them; master overhead {100 * over:5.1f} %")
-    print(f"  implicit / jacobi = {per['implicit'] / per['jacobi']:.2f} (target <= 3)")
-
     clamped = to_clamped(spec)
     paths = resolve_fmus(clamped)
     r = run_system(clamped, os.path.join(tmp, "jacobi_clamped"), algorithm="jacobi", stop_time=T, step_size=h,
                    progress=False, paths=paths)
     ours = r.energy["loop_time_s"] / steps
+    del r
+    gc.collect()
     ssp = export_ssp(clamped, paths, os.path.join(tmp, "closed_loop.ssp"))
     from libcosimpy.CosimExecution import CosimExecution
     from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
@@ -58,6 +50,18 @@ def main(steps):
     print(f"  our jacobi (with recorder and energy monitor) {ours * 1e6:8.1f} us/step")
     print(f"  libcosim fixed-step (no observer)            {theirs * 1e6:8.1f} us/step")
     print(f"  ours / libcosim = {ours / theirs:.2f} (target <= 1)")
+    gc.collect()
+
+    per = {}
+    print(f"closed-loop scenario, N = 10, {steps} steps of {h} s")
+    for alg in ("jacobi", "gauss-seidel", "implicit"):
+        r = run_system(spec, os.path.join(tmp, alg), algorithm=alg, stop_time=T, step_size=h, progress=False)
+        e = r.energy
+        per[alg] = e["loop_time_s"] / steps
+        over = (e["loop_time_s"] - e["loop_fmi_call_time_s"]) / e["loop_fmi_call_time_s"]
+        print(f"  {alg:13s} {per[alg] * 1e6:8.1f} us/step   FMI calls {e['loop_fmi_calls'] / steps:5.1f}/step, "
+              f"{e['loop_fmi_call_time_s'] / steps * 1e6:7.1f} us/step inside them; master overhead {100 * over:5.1f} %")
+    print(f"  implicit / jacobi = {per['implicit'] / per['jacobi']:.2f} (target <= 3)")
 
 
 if __name__ == "__main__":
