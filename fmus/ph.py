@@ -371,15 +371,24 @@ class MidpointStepper:
     saves the product with A but doubles the rounding in the energy identity;
     a LAPACK banded solve was slower than SuperLU here: both measured, both dropped.)
 
+    One step of iterative refinement (residual of the linear system, one more
+    solve with the cached factors) removes the systematic part of the rounding:
+    on the beam with random held inputs the identity then closes to about 1e-14
+    relative over 10^4 steps instead of about 1e-12 (benchmarks/accuracy_report.py).
+
     Parameters
     ----------
     system : PHSystem
     cache_size : int
         How many step sizes to keep factorisations for.
+    refine : int or None
+        Refinement steps per step; default 1 for dense systems, 0 for sparse ones
+        (where it would double the cost of a step).
     """
 
-    def __init__(self, system: PHSystem, cache_size: int = 8):
+    def __init__(self, system: PHSystem, cache_size: int = 8, refine: int | None = None):
         self.system = system
+        self.refine = int(refine) if refine is not None else (0 if system.sparse else 1)
         self._cache: dict = {}
         self._cache_size = int(cache_size)
         s = system
@@ -416,13 +425,30 @@ class MidpointStepper:
             M = sp.identity(n, format="csc") - (0.5 * h) * self._A
             if k:
                 M = sp.bmat([[M, -h * s.G], [self._GtQ, None]], format="csc")
-            fac = spla.splu(sp.csc_matrix(M)).solve
+            M = sp.csc_matrix(M)
+            lu_solve = spla.splu(M).solve
+            if self.refine:
+                def fac(rhs, M=M, solve=lu_solve, refine=self.refine):
+                    sol = solve(rhs)
+                    for _ in range(refine):
+                        sol = sol + solve(rhs - M @ sol)
+                    return sol
+            else:
+                fac = lu_solve
         else:
             M = np.eye(n) - (0.5 * h) * self._A
             if k:
                 M = np.block([[M, -h * s.G], [self._GtQ, np.zeros((k, k))]])
             lu = sla.lu_factor(M)
-            fac = lambda rhs, lu=lu: sla.lu_solve(lu, rhs, check_finite=False)
+            solve = lambda rhs, lu=lu: sla.lu_solve(lu, rhs, check_finite=False)
+            if self.refine:
+                def fac(rhs, M=M, solve=solve, refine=self.refine):
+                    sol = solve(rhs)
+                    for _ in range(refine):
+                        sol = sol + solve(rhs - M @ sol)
+                    return sol
+            else:
+                fac = solve
         if len(self._cache) >= self._cache_size:
             self._cache.pop(next(iter(self._cache)))
         self._cache[h] = fac
