@@ -59,6 +59,15 @@ def test_free_vibration_conserves_energy(tmp_path, fmu_dir, scenario_path):
     assert np.abs(data["object.q_2"]).max() > 0.05   # it does vibrate
 
 
+def test_stiff_steel_strip_conserves_energy(tmp_path, scenario_path):
+    """A physical strip: frequencies over 5.6 decades, h = 1 ms, no damping (FMUs built for it on the fly)."""
+    spec = load_scenario(scenario_path("steel_strip_free_vibration"))
+    res = run_system(spec, str(tmp_path / "steel"), fmu_dir=str(tmp_path / "fmus"), progress=False)
+    H = np.asarray(res.history["H"])
+    assert np.abs(H - H[0]).max() <= 1e-12 * H[0]
+    assert res.energy["max_constraint_violation"] <= 1e-12
+
+
 def _errors(spec, tmp_path, fmu_dir, algorithm, steps, T=2.0):
     from orchestrator.master import resolve_fmus
     paths = resolve_fmus(spec, fmu_dir)

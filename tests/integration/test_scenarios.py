@@ -14,7 +14,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 
 def test_shipped_scenarios_parse(scenario_path):
-    for name in ("open_loop_step", "closed_loop_step", "free_vibration"):
+    for name in ("open_loop_step", "closed_loop_step", "free_vibration", "steel_strip_free_vibration"):
         spec = load_scenario(scenario_path(name))
         assert spec.units and spec.bonds
 
@@ -131,5 +131,15 @@ def test_cli_run_reference_compare(tmp_path, fmu_dir, scenario_path):
     assert r.returncode == 0, r.stderr
     table = {row["column"]: row for row in json.loads(r.stdout)}
     assert table["object.q_2"]["max_rel"] < 1e-9
+    ssp = tmp_path / "cl.ssp"
+    r = subprocess.run(base + ["export-ssp", scenario_path("closed_loop_step"), "--out", str(ssp), "--fmu-dir", fmu_dir],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    import zipfile
+    with zipfile.ZipFile(ssp) as z:
+        names = z.namelist()
+        ssd = z.read("SystemStructure.ssd").decode()
+    assert {"SystemStructure.ssd", "resources/BeamClamped.fmu", "resources/Object.fmu", "resources/Controller.fmu"} <= set(names)
+    assert 'factor="-1.0" offset="1.0"' in ssd      # torque = reference - controller output
     r = subprocess.run(base + ["run", "no_such.toml"], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode != 0 and "cannot read the file" in r.stderr
