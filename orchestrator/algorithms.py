@@ -85,7 +85,6 @@ class Coupling:
         for src in spec.sources:
             if src.input not in self.uidx:
                 src_only.setdefault(src.input, []).append(src)
-        self.source_only = src_only
         self.src_only_of = {n: [(p, srcs) for p, srcs in src_only.items() if p.unit == n] for n in units}
         self.set_io = {n: units[n].real_io([units[n].ref(unknowns[i].var) for i in self.unit_unknowns[n]]
                                            + [units[n].ref(p.var) for p, _ in self.src_only_of[n]]) for n in units}
@@ -102,7 +101,6 @@ class Coupling:
                 rows = [self.unit_outputs[n].index(o) for o in cout]
                 cols = [self.unit_unknowns[n].index(i) for i in cin]
                 self.constraint_index[n] = (np.array(cin), np.array(cout), target, np.ix_(rows, cols))
-        self.sources_on = {p: [src for src in spec.sources if src.input == p] for p in unknowns}
         # bonds: U_bond = P @ Y + sources; constraints: Rc @ Y1 = values
         nu, ny = len(unknowns), len(self.outputs)
         P = np.zeros((nu, ny))

@@ -165,6 +165,8 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
         k = steps
     except (FmuCallError, AlgorithmError) as exc:
         error = exc
+    except KeyboardInterrupt:
+        error = RunFailed("interrupted by the user")
     finally:
         if progress:
             print("", file=sys.stderr)

@@ -109,3 +109,14 @@ def test_factorisation_cache_per_step_size():
     for h in (0.1, 0.2, 0.1, 0.3):
         st.step(np.zeros(6), np.zeros(2), h)
     assert len(st._cache) == 2
+
+
+def test_power_functions_match_the_energy_rate():
+    """dH/dt = y^T u - e^T R e along the flow (the continuous-time power balance)."""
+    s = random_ph(n=6, m=2, seed=9)
+    rng = np.random.default_rng(0)
+    x, u = rng.standard_normal(6), rng.standard_normal(2)
+    xdot = s.A @ x + s.B @ u
+    dH = float(s.effort(x) @ xdot)
+    assert abs(dH - (s.supplied_power(x, u) - s.dissipated_power(x))) < 1e-12 * max(1.0, abs(dH))
+    assert s.dissipated_power(x) >= 0
