@@ -426,29 +426,13 @@ class MidpointStepper:
             if k:
                 M = sp.bmat([[M, -h * s.G], [self._GtQ, None]], format="csc")
             M = sp.csc_matrix(M)
-            lu_solve = spla.splu(M).solve
-            if self.refine:
-                def fac(rhs, M=M, solve=lu_solve, refine=self.refine):
-                    sol = solve(rhs)
-                    for _ in range(refine):
-                        sol = sol + solve(rhs - M @ sol)
-                    return sol
-            else:
-                fac = lu_solve
+            fac = _refined(spla.splu(M).solve, M, self.refine)
         else:
             M = np.eye(n) - (0.5 * h) * self._A
             if k:
                 M = np.block([[M, -h * s.G], [self._GtQ, np.zeros((k, k))]])
             lu = sla.lu_factor(M)
-            solve = lambda rhs, lu=lu: sla.lu_solve(lu, rhs, check_finite=False)
-            if self.refine:
-                def fac(rhs, M=M, solve=solve, refine=self.refine):
-                    sol = solve(rhs)
-                    for _ in range(refine):
-                        sol = sol + solve(rhs - M @ sol)
-                    return sol
-            else:
-                fac = solve
+            fac = _refined(lambda rhs, lu=lu: sla.lu_solve(lu, rhs, check_finite=False), M, self.refine)
         if len(self._cache) >= self._cache_size:
             self._cache.pop(next(iter(self._cache)))
         self._cache[h] = fac
@@ -487,6 +471,20 @@ class MidpointStepper:
         E_diss = 0.0 if self._R_zero else h * float(em @ (self._R @ em))
         E_c = h * float((self._G.T @ em) @ lam) if k else 0.0
         return StepResult(x1, y_mid, lam, E_in, E_diss, E_c)
+
+
+def _refined(solve, M, refine: int):
+    """``solve`` followed by ``refine`` steps of iterative refinement with the same factors."""
+    if not refine:
+        return solve
+
+    def refined_solve(rhs):
+        sol = solve(rhs)
+        for _ in range(refine):
+            sol = sol + solve(rhs - M @ sol)
+        return sol
+
+    return refined_solve
 
 
 class ExactStepper:
