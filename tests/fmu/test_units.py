@@ -28,7 +28,10 @@ def test_fmpy_validate_reports_no_problem(fmu_dir, name):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_fmutool_check_reports_no_problem(fmu_dir, name):
-    r = subprocess.run(["fmutool", "-input", f"{fmu_dir}/{name}.fmu", "-check"], capture_output=True, text=True)
+    # the console script's own entry point, run with this interpreter (no reliance on PATH)
+    code = ("import sys; from fmu_manipulation_toolbox.cli.fmutool import fmutool; "
+            f"sys.argv = ['fmutool', '-input', {f'{fmu_dir}/{name}.fmu'!r}, '-check']; fmutool()")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     text = r.stdout + r.stderr
     assert r.returncode == 0, text
     assert "compliant with FMI-2.0" in text and "No semantic error" in text, text
