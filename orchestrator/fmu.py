@@ -122,7 +122,6 @@ class FmuUnit:
         cs = self.md.coSimulation
         if cs is None:
             raise ValueError(f"{self.path} is not a co-simulation FMU")
-        self.can_get_set_state = bool(cs.canGetAndSetFMUstate)
         self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=self._unzip, modelIdentifier=cs.modelIdentifier,
                              instanceName=name)
         try:
@@ -161,19 +160,22 @@ class FmuUnit:
             label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
             raise FmuCallError(self.name, call, self.time, label, self.messages)
 
-    def read(self, io: "RealIO") -> np.ndarray:
-        """fmi2GetReal into io's buffer; returns a copy as a float array."""
-        if io.n == 0:
-            return io.arr.copy()
+    def _fast(self, call: str, fn, *args) -> None:
+        """Call one of fmpy's loaded FMI functions directly (timed, status checked)."""
         t0 = perf_counter()
         try:
-            if self._fast_get is not None:
-                self._check("fmi2GetReal", self._fast_get(self.fmu.component, io.vr, io.n, io.buf))
-            else:
-                io.arr[:] = self.get_real(io.refs)
+            self._check(call, fn(*args))
         finally:
             self.call_time += perf_counter() - t0
             self.calls += 1
+
+    def read(self, io: "RealIO") -> np.ndarray:
+        """fmi2GetReal into io's buffer; returns a copy as a float array."""
+        if io.n:
+            if self._fast_get is not None:
+                self._fast("fmi2GetReal", self._fast_get, self.fmu.component, io.vr, io.n, io.buf)
+            else:
+                io.arr[:] = self.get_real(io.refs)
         return io.arr.copy()
 
     def write(self, io: "RealIO", values) -> None:
@@ -181,15 +183,10 @@ class FmuUnit:
         if io.n == 0:
             return
         io.arr[:] = values
-        t0 = perf_counter()
-        try:
-            if self._fast_set is not None:
-                self._check("fmi2SetReal", self._fast_set(self.fmu.component, io.vr, io.n, io.buf))
-            else:
-                self.set_real(io.refs, list(io.arr))
-        finally:
-            self.call_time += perf_counter() - t0
-            self.calls += 1
+        if self._fast_set is not None:
+            self._fast("fmi2SetReal", self._fast_set, self.fmu.component, io.vr, io.n, io.buf)
+        else:
+            self.set_real(io.refs, list(io.arr))
 
     def ref(self, name: str) -> int:
         try:
@@ -200,16 +197,6 @@ class FmuUnit:
     def names(self, causality: str):
         """Variable names with the given causality, in model-description order."""
         return [n for n, c in self.causality.items() if c == causality]
-
-    def start_value(self, name: str):
-        v = self.variables[name]
-        if v.start is None:
-            return None
-        if v.type == "Real":
-            return float(v.start)
-        if v.type == "Integer":
-            return int(v.start)
-        return v.start
 
     # ---------------------------------------------------------------- calls
     def initialize(self, start_time: float = 0.0, parameters: dict | None = None):
@@ -241,12 +228,7 @@ class FmuUnit:
 
     def do_step(self, t: float, h: float):
         if self._fast_step is not None:
-            t0 = perf_counter()
-            try:
-                self._check("fmi2DoStep", self._fast_step(self.fmu.component, t, h, 1))
-            finally:
-                self.call_time += perf_counter() - t0
-                self.calls += 1
+            self._fast("fmi2DoStep", self._fast_step, self.fmu.component, t, h, 1)
         else:
             self._call("fmi2DoStep", self.fmu.doStep, t, h)
         self.time = t + h
