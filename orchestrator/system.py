@@ -169,6 +169,12 @@ def _number(p, where, value, needle, positive=False, allow_zero=True):
     return v
 
 
+def _unknown_keys(p, where, table, allowed, what="key"):
+    """Report every key of ``table`` not in ``allowed`` (listed in the message in the given order)."""
+    for key in sorted(set(table) - set(allowed)):
+        p.add(f"{where}.{key}" if where else key, f"unknown {what}; allowed: {', '.join(allowed)}", key)
+
+
 def _port(p, where, text, units, needle):
     if not isinstance(text, str) or not re.fullmatch(r"[A-Za-z_]\w*\.[A-Za-z_][\w.\[\]]*", text):
         p.add(where, f"must be 'unit.variable'; got {text!r}", needle)
@@ -187,15 +193,13 @@ def parse_scenario(path: str, text: str) -> SystemSpec:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(path, [f"TOML syntax error: {exc}"]) from None
     p = _Problems(text)
-    known = {"name", "description", "simulation", "build", "units", "bonds", "sources", "constraints"}
-    for key in sorted(set(data) - known):
-        p.add(key, f"unknown section or key; allowed: {', '.join(sorted(known))}", key)
+    _unknown_keys(p, "", data, sorted({"name", "description", "simulation", "build", "units", "bonds", "sources",
+                                       "constraints"}), "section or key")
     sim = data.get("simulation", {})
     if not isinstance(sim, dict):
         p.add("simulation", "must be a table", "[simulation]")
         sim = {}
-    for key in sorted(set(sim) - {"stop_time", "step_size", "algorithm", "record", "order"}):
-        p.add(f"simulation.{key}", "unknown key; allowed: stop_time, step_size, algorithm, record, order", key)
+    _unknown_keys(p, "simulation", sim, ("stop_time", "step_size", "algorithm", "record", "order"))
     stop = _number(p, "simulation.stop_time", sim.get("stop_time", 10.0), "stop_time", positive=True, allow_zero=False)
     step = _number(p, "simulation.step_size", sim.get("step_size", 0.01), "step_size", positive=True, allow_zero=False)
     algorithm = sim.get("algorithm", "implicit")
@@ -211,15 +215,13 @@ def parse_scenario(path: str, text: str) -> SystemSpec:
         if not isinstance(u, dict) or not isinstance(u.get("fmu"), str):
             p.add(where, "needs fmu = \"File.fmu\"", f"[units.{name}]")
             continue
-        for key in sorted(set(u) - {"fmu", "parameters"}):
-            p.add(f"{where}.{key}", "unknown key; allowed: fmu, parameters", key)
+        _unknown_keys(p, where, u, ("fmu", "parameters"))
         params = u.get("parameters", {})
         if not isinstance(params, dict):
             p.add(f"{where}.parameters", "must be a table", f"[units.{name}.parameters]")
             params = {}
         for k, v in params.items():
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-                p.add(f"{where}.parameters.{k}", f"must be a finite number; got {v!r}", f"{k} =")
+            _number(p, f"{where}.parameters.{k}", v, f"{k} =")
         units[name] = UnitSpec(name, u["fmu"], dict(params))
     bonds = []
     for i, b in enumerate(data.get("bonds", [])):
@@ -227,8 +229,7 @@ def parse_scenario(path: str, text: str) -> SystemSpec:
         if not isinstance(b, dict):
             p.add(where, "must be a table")
             continue
-        for key in sorted(set(b) - {"name", "a", "b", "sign"}):
-            p.add(f"{where}.{key}", "unknown key; allowed: name, a, b, sign", key)
+        _unknown_keys(p, where, b, ("name", "a", "b", "sign"))
         ports = []
         for side in ("a", "b"):
             pair = b.get(side)
@@ -248,8 +249,7 @@ def parse_scenario(path: str, text: str) -> SystemSpec:
         if not isinstance(s, dict):
             p.add(where, "must be a table")
             continue
-        for key in sorted(set(s) - {"input", "conjugate", "kind", "value", "start", "frequency"}):
-            p.add(f"{where}.{key}", "unknown key; allowed: input, conjugate, kind, value, start, frequency", key)
+        _unknown_keys(p, where, s, ("input", "conjugate", "kind", "value", "start", "frequency"))
         port = _port(p, f"{where}.input", s.get("input"), units, str(s.get("input")))
         conj = s.get("conjugate")
         cport = None
@@ -272,8 +272,7 @@ def parse_scenario(path: str, text: str) -> SystemSpec:
         if not isinstance(c, dict):
             p.add(where, "must be a table")
             continue
-        for key in sorted(set(c) - {"name", "outputs", "inputs", "values", "power_sign"}):
-            p.add(f"{where}.{key}", "unknown key; allowed: name, outputs, inputs, values, power_sign", key)
+        _unknown_keys(p, where, c, ("name", "outputs", "inputs", "values", "power_sign"))
         outs = [_port(p, f"{where}.outputs", o, units, str(o)) for o in c.get("outputs", [])]
         ins = [_port(p, f"{where}.inputs", o, units, str(o)) for o in c.get("inputs", [])]
         values = c.get("values", [0.0] * len(outs))
@@ -307,9 +306,7 @@ def parse_scenario(path: str, text: str) -> SystemSpec:
     if not isinstance(build, dict):
         p.add("build", "must be a table", "[build]")
         build = {}
-    for key in sorted(set(build) - {"elements", "order", "state_weight", "input_weight", "passivity", "parameters"}):
-        p.add(f"build.{key}", "unknown key; allowed: elements, order, state_weight, input_weight, passivity, parameters",
-              key)
+    _unknown_keys(p, "build", build, ("elements", "order", "state_weight", "input_weight", "passivity", "parameters"))
     if p.items:
         raise ScenarioError(path, p.items)
     return SystemSpec(str(data.get("name", os.path.splitext(os.path.basename(path))[0])), str(data.get("description", "")),

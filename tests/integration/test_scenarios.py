@@ -143,3 +143,17 @@ def test_cli_run_reference_compare(tmp_path, fmu_dir, scenario_path):
     assert 'factor="-1.0" offset="1.0"' in ssd      # torque = reference - controller output
     r = subprocess.run(base + ["run", "no_such.toml"], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode != 0 and "cannot read the file" in r.stderr
+
+
+def test_unknown_keys_and_bad_parameter_values_are_reported():
+    text = ('foo = 1\n[simulation]\nbar = 2\n[units.beam]\nfmu = "Beam.fmu"\nzz = 1\n'
+            '[units.beam.parameters]\nEI = "x"\n[build]\nqq = 1\n')
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario("keys.toml", text)
+    msg = str(exc.value)
+    for part in ["foo (line 1): unknown section or key; allowed: bonds, build, constraints",
+                 "simulation.bar (line 3): unknown key; allowed: stop_time, step_size, algorithm, record, order",
+                 "units.beam.zz (line 6): unknown key; allowed: fmu, parameters",
+                 "units.beam.parameters.EI (line 8): must be a finite number; got 'x'",
+                 "build.qq (line 10): unknown key; allowed: elements, order"]:
+        assert part in msg, (part, msg)
