@@ -17,6 +17,7 @@ import numpy as np
 from fmus.parameters import PlantParameters
 from orchestrator.build import build_fmus
 from orchestrator.fmu import FmuUnit
+from orchestrator.libcosim import LibcosimUnit
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -42,29 +43,15 @@ def fmpy_loop(path, steps, h=0.01):
 
 
 def libcosim_loop(path, steps, h=0.01):
-    from libcosimpy.CosimExecution import CosimExecution
-    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
-    from libcosimpy.CosimManipulator import CosimManipulator
-    from libcosimpy.CosimObserver import CosimObserver
-    from libcosimpy.CosimSlave import CosimLocalSlave
-
-    log_output_level(CosimLogLevel.ERROR)
-    ex = CosimExecution.from_step_size(step_size=int(round(h * 1e9)))
-    idx = ex.add_local_slave(CosimLocalSlave(fmu_path=path, instance_name="beam"))
-    obs = CosimObserver.create_last_value()
-    ex.add_observer(obs)
-    man = CosimManipulator.create_override()
-    ex.add_manipulator(man)
-    vs = ex.slave_variables(idx)
-    ins = [v.reference for v in vs if v.causality == 2]
-    outs = [v.reference for v in vs if v.causality == 3]
+    u = LibcosimUnit(path, h, "beam")
+    ins, outs = u.names("input"), u.names("output")
     vals = list(np.linspace(0.1, 0.7, len(ins)))
-    ex.step(10)
+    u.step(10)
     t0 = time.perf_counter()
     for _ in range(steps):
-        man.slave_real_values(idx, ins, vals)
-        ex.step(1)
-        obs.last_real_values(idx, outs)
+        u.set(ins, vals)
+        u.step(1)
+        u.get(outs)
     return (time.perf_counter() - t0) / steps
 
 

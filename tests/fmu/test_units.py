@@ -16,6 +16,8 @@ from fmus.object.model import object_model
 from fmus.ph import MidpointStepper
 from fmus.parameters import PlantParameters
 
+from orchestrator.libcosim import LibcosimUnit
+
 from .helpers import open_unit, run_random
 
 NAMES = ["Beam", "BeamClamped", "Object", "Controller"]
@@ -204,25 +206,11 @@ def test_serialised_state_restores_into_fresh_instance(fmu_dir):
         b.close()
 
 
-def _libcosim_run(path, inputs, steps, h, record, initial=None):
-    from libcosimpy.CosimExecution import CosimExecution
-    from libcosimpy.CosimManipulator import CosimManipulator
-    from libcosimpy.CosimObserver import CosimObserver
-    from libcosimpy.CosimSlave import CosimLocalSlave
-
-    ex = CosimExecution.from_step_size(step_size=int(round(h * 1e9)))
-    idx = ex.add_local_slave(CosimLocalSlave(fmu_path=path, instance_name="unit"))
-    obs = CosimObserver.create_last_value()
-    ex.add_observer(obs)
-    man = CosimManipulator.create_override()
-    ex.add_manipulator(man)
-    refs = {v.name.decode(): v.reference for v in ex.slave_variables(idx)}
-    for n, v in (initial or {}).items():
-        ex.real_initial_value(idx, refs[n], v)
-    names = list(inputs)
-    man.slave_real_values(idx, [refs[n] for n in names], [inputs[n] for n in names])
-    ex.step(steps)
-    return obs.last_real_values(idx, [refs[n] for n in record])
+def _libcosim_run(path, inputs, steps, h, record):
+    unit = LibcosimUnit(path, h)
+    unit.set(list(inputs), list(inputs.values()))
+    unit.step(steps)
+    return unit.get(record)
 
 
 @pytest.mark.parametrize("name, inputs, record", [
