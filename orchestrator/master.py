@@ -139,6 +139,7 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
     started = _time.perf_counter()
     error = None
     alg = None
+    loop = None  # (start time, FMI time, FMI calls) when the stepping loop began
     try:
         for name, u in spec.units.items():
             units[name] = FmuUnit(paths[name], name)
@@ -150,9 +151,7 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
         recorder = Recorder(os.path.join(out, "results.csv"), coupling, record, every=record_every)
         recorder.sample(0.0)
         monitor = EnergyMonitor(coupling, units)
-        loop_start = _time.perf_counter()
-        loop_fmi0 = sum(u.call_time for u in units.values())
-        loop_calls0 = sum(u.calls for u in units.values())
+        loop = (_time.perf_counter(), sum(u.call_time for u in units.values()), sum(u.calls for u in units.values()))
         last = [started]
         for k in range(steps):
             t = k * h
@@ -180,9 +179,9 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
     wall = _time.perf_counter() - started
     extra = {"algorithm": algorithm, "step_size": h, "stop_time": stop, "steps_done": k, "complete": error is None,
              "wall_time_s": wall, "fmi_call_time_s": fmi_time, "fmi_calls": fmi_calls,
-             "loop_time_s": (loop_end - loop_start) if "loop_start" in locals() else None,
-             "loop_fmi_call_time_s": (fmi_time - loop_fmi0) if "loop_fmi0" in locals() else None,
-             "loop_fmi_calls": (fmi_calls - loop_calls0) if "loop_calls0" in locals() else None,
+             "loop_time_s": loop_end - loop[0] if loop else None,
+             "loop_fmi_call_time_s": fmi_time - loop[1] if loop else None,
+             "loop_fmi_calls": fmi_calls - loop[2] if loop else None,
              "stats": alg.stats if alg else {}}
     if error is not None:
         extra["error"] = str(error)
