@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 
 __all__ = ["ParameterError", "PlantParameters", "PARAMETER_INFO", "DEFAULT_ACTUATORS"]
 

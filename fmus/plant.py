@@ -29,7 +29,6 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-import scipy.linalg as sla
 import scipy.sparse as sp
 
 from .beam.model import BeamModel, beam_model
@@ -230,7 +229,6 @@ def assemble_plant(params: PlantParameters | None = None) -> Plant:
     bm = beam_model(p)
     ob = object_model(p)
     bs = bm.system
-    nb = bs.nstates
     Bfull = sp.csr_matrix(bs.B)
     Bb = Bfull[:, 0:2]          # v_b, w_b columns
     Ba = Bfull[:, 2:4]          # F_a, T_a columns: the clamp

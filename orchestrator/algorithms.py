@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .system import Port, SystemSpec
+from .system import SystemSpec
 
 __all__ = ["AlgorithmError", "Coupling", "CouplingAlgorithm", "Jacobi", "GaussSeidel", "Implicit", "make_algorithm"]
 

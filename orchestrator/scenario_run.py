@@ -53,23 +53,17 @@ def run_scenario_cli(args) -> int:
         complete = False
         res = None
     results = read_results(os.path.join(out, "results.csv")) if os.path.exists(os.path.join(out, "results.csv")) else {}
-    with open(os.path.join(out, "energy.json")) as f:
-        energy = json.load(f)
-    hist = _energy_history_from(res)
-    _plots(out, results, hist, f"{spec.name} ({algorithm}, h = {energy.get('step_size')})")
+    h = args.step_size or spec.step_size
+    _plots(out, results, res.history if res is not None else None, f"{spec.name} ({algorithm}, h = {h:g})")
     if not complete:
         return 1
     e = res.energy
-    print(f"{spec.name}: {res.steps} steps of {energy['step_size']:g} s with {algorithm} in {res.wall_time:.1f} s")
+    print(f"{spec.name}: {res.steps} steps of {h:g} s with {algorithm} in {res.wall_time:.1f} s")
     print(f"  wrote {out}/results.csv, {out}/energy.json, {out}/theta_b.png, {out}/energy.png")
     print(f"  final angular position at b: {results['object.q_2'][-1]:.6f} rad" if "object.q_2" in results else "")
     print(f"  energy: total balance residual {e['total_residual']:.3e} J (scale {e['energy_scale']:.3e} J), "
           f"bond residuals {e['bond_residual_sum']:.3e} J, max constraint violation {e['max_constraint_violation']:.2e}")
     return 0
-
-
-def _energy_history_from(res):
-    return getattr(res, "history", None)
 
 
 # -------------------------------------------------------------------- reference
@@ -90,7 +84,6 @@ def monolithic_for_scenario(spec, method: str, stop_time=None, step_size=None, p
     import zipfile
 
     from fmus.controller.model import controller_from_dict
-    from fmus.parameters import PARAMETER_INFO, PlantParameters
     from fmus.plant import assemble_plant
     from fmus.reference import simulate
 

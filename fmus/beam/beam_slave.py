@@ -12,8 +12,6 @@ try:  # inside an FMU: make sure the bundled fmus package is importable (see fmu
 except ImportError:  # building from the source tree
     pass
 
-import numpy as np
-
 from fmus.beam.model import beam_model
 from fmus.parameters import PlantParameters, range_problems
 from fmus.slave_base import POWER_NOTE, PortHamiltonianSlave

@@ -305,7 +305,7 @@ def closed_loop(plant: PHSystem, controller) -> PHSystem:
     """
     p = plant.dense()
     c = controller
-    n, nc, m = p.nstates, c.nstates, p.ninputs
+    nc, m = c.nstates, p.ninputs
     J = np.block([[p.J, -p.B @ c.B.T], [c.B @ p.B.T, c.J]])
     R = sla.block_diag(p.R, c.R)
     Q = sla.block_diag(p.Q, c.Q)
@@ -340,7 +340,6 @@ def popov_grid(*systems, n: int = 4000) -> np.ndarray:
 def transfer_function(system, w: np.ndarray) -> np.ndarray:
     r"""Frequency response :math:`G(j w) = C (j w I - A)^{-1} B`, shape (len(w), p, m)."""
     A, B, C = system.A, system.B, system.C
-    n = A.shape[0]
     lam, X = np.linalg.eig(A)
     Xi_B = np.linalg.solve(X, B)
     CX = C @ X

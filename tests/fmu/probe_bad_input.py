@@ -4,7 +4,6 @@ A crash of the host would show up as a non-zero exit code without the JSON line.
 """
 import json
 import math
-import os
 import resource
 import sys
 

@@ -2,7 +2,6 @@
 import control
 import numpy as np
 import pytest
-import scipy.linalg as sla
 
 from fmus.controller.design import (DesignError, closed_loop, design_reduced_controller,
                                     effort_constraint_reduction, enforce_passivity, lqg_balance,
@@ -113,7 +112,7 @@ def test_certificate_detects_non_passive_controller(plant):
     d = design_reduced_controller(plant, 7, passivity="check")
     cert = d.certificate
     assert not cert["passive"] and cert["Rc_min_eig"] < 0
-    w = popov_w = np.logspace(-3, 4, 20000)
+    w = np.logspace(-3, 4, 20000)
     pm = _dense_popov(d.controller, w).min()
     assert pm < 0 and cert["popov_min"] < 0       # both see the loss of passivity
     KYP = d.controller.A.T @ d.controller.Q + d.controller.Q @ d.controller.A

@@ -5,7 +5,7 @@ import pytest
 from fmus.beam.model import beam_model, torque_input_matrix
 from fmus.object.model import object_model
 from fmus.parameters import ParameterError, PlantParameters
-from fmus.ph import ExactStepper, MidpointStepper, _dense
+from fmus.ph import ExactStepper, MidpointStepper
 from fmus.plant import assemble_plant
 
 
@@ -50,7 +50,6 @@ def test_every_actuator_acts_after_the_clamp(plant):
         B = s.B
         assert np.all(np.linalg.norm(B, axis=0) > 1e-3)
     # a plain element indicator would put tau_1 only on the clamped node: ours does not
-    bm = plant.beam
     clamped_share = torque_input_matrix(plant.params)[0, 0]
     assert clamped_share < torque_input_matrix(plant.params)[:, 0].sum()
 
