@@ -25,6 +25,8 @@ classes and pyMOR's reductors.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .system import SystemSpec
@@ -39,10 +41,18 @@ class AlgorithmError(RuntimeError):
 class Coupling:
     """The interface of a system: unknown held inputs, coupled outputs, sources, residual.
 
-    Unknowns U are the inputs driven by bonds and constraints; Y are the outputs
-    that bonds, constraints and sources refer to. ``watch`` adds variables (recorded
-    ones, unit energies) that are read in the same fmi2GetReal call as Y after
-    every unit step, into the vector Z, so observers need no FMI call of their own.
+    Unknowns U are the inputs driven by bonds and constraints; Y holds the outputs
+    that bonds, constraints and sources refer to, followed per unit by the watched
+    variables (``watch``: recorded ones, unit energies). Every unit's share of U and
+    of Y is one contiguous slice (its constraint inputs and outputs first), read and
+    written with one fmi2SetReal and one fmi2GetReal per step; ``Z`` is the Y of the
+    latest complete step, so observers need no FMI call of their own.
+
+    The held inputs and the outputs of a step live in one of two preallocated
+    vectors X = [U, Y] (:attr:`X`; a step writes the one the previous step did not),
+    bound to the units' fmi2SetReal/fmi2GetReal by address (:meth:`FmuUnit.bind`):
+    the coupling of the linear bonds is the fixed matrix :attr:`W`,
+    U = W [U_prev, Y_prev] + sources, and no value is copied on the hot path.
 
     Parameters
     ----------
@@ -52,84 +62,112 @@ class Coupling:
     watch : sequence of Port
     """
 
-    def __init__(self, spec: SystemSpec, units: dict, watch=()):
+    def __init__(self, spec: SystemSpec, units: dict, watch=(), rows: int = 2):
         self.spec = spec
         self.units = units
-        unknowns = []
-        for b in spec.bonds:
-            unknowns += [b.a_in, b.b_in]
-        for c in spec.constraints:
-            unknowns += list(c.inputs)
+        names = list(units)
+        self.constraints_of = {n: [c for c in spec.constraints if c.inputs[0].unit == n] for n in names}
+        bond_in = [p for b in spec.bonds for p in (b.a_in, b.b_in)]
+        coupled = [p for b in spec.bonds for p in (b.a_out, b.b_out)]
+        coupled += [p for c in spec.constraints for p in c.outputs] + [src.conjugate for src in spec.sources]
+        coupled = list(dict.fromkeys(coupled))
+        self.watch = list(dict.fromkeys(watch))
+        unknowns, outputs = [], []
+        self.u_slice, self.y_slice, self.c_slices = {}, {}, {}
+        for n in names:
+            cin = [p for c in self.constraints_of[n] for p in c.inputs]
+            cout = list(dict.fromkeys(p for c in self.constraints_of[n] for p in c.outputs))
+            mine_u = list(dict.fromkeys(cin + [p for p in bond_in if p.unit == n]))
+            mine_y = cout + [p for p in coupled if p.unit == n and p not in cout]
+            mine_y += [p for p in self.watch if p.unit == n and p not in mine_y]
+            u0, y0 = len(unknowns), len(outputs)
+            unknowns += mine_u
+            outputs += mine_y
+            self.u_slice[n] = slice(u0, len(unknowns))
+            self.y_slice[n] = slice(y0, len(outputs))
+            self.c_slices[n] = (slice(u0, u0 + len(cin)), slice(y0, y0 + len(cout)))
         self.unknowns = unknowns
         self.uidx = {p: i for i, p in enumerate(unknowns)}
-        outs = []
-        for b in spec.bonds:
-            outs += [b.a_out, b.b_out]
-        for c in spec.constraints:
-            outs += list(c.outputs)
-        for src in spec.sources:
-            outs.append(src.conjugate)
-        self.outputs = list(dict.fromkeys(outs))
-        self.oidx = {p: i for i, p in enumerate(self.outputs)}
+        self.outputs = outputs
+        self.oidx = {p: i for i, p in enumerate(outputs)}
+        self.coupled = np.array([self.oidx[p] for p in coupled], dtype=int)
         self.sources = spec.sources
-        self.watch = list(dict.fromkeys(watch))
-        self.widx = {p: i for i, p in enumerate(self.watch)}
-        self.Z = np.zeros(len(self.watch))
-        self.unit_unknowns = {n: [i for i, p in enumerate(unknowns) if p.unit == n] for n in units}
-        self.unit_outputs = {n: [i for i, p in enumerate(self.outputs) if p.unit == n] for n in units}
-        self.unit_watch = {n: [i for i, p in enumerate(self.watch) if p.unit == n] for n in units}
-        self.read_io = {n: units[n].real_io([units[n].ref(self.outputs[i].var) for i in self.unit_outputs[n]]
-                                            + [units[n].ref(self.watch[i].var) for i in self.unit_watch[n]])
-                        for n in units}
+        self.widx = {p: self.oidx[p] for p in self.watch}
+        nu, ny = len(unknowns), len(outputs)
+        self.unit_unknowns = {n: list(range(nu))[self.u_slice[n]] for n in names}
+        self.unit_outputs = {n: list(range(ny))[self.y_slice[n]] for n in names}
+        self.read_io = {n: units[n].real_io([units[n].ref(p.var) for p in outputs[self.y_slice[n]]]) for n in names}
         src_only = {}
         for src in spec.sources:
             if src.input not in self.uidx:
                 src_only.setdefault(src.input, []).append(src)
-        self.src_only_of = {n: [(p, srcs) for p, srcs in src_only.items() if p.unit == n] for n in units}
-        self.set_io = {n: units[n].real_io([units[n].ref(unknowns[i].var) for i in self.unit_unknowns[n]]
-                                           + [units[n].ref(p.var) for p, _ in self.src_only_of[n]]) for n in units}
-        self._uu = {n: np.array(self.unit_unknowns[n], dtype=int) for n in units}
-        self._uo = {n: np.array(self.unit_outputs[n], dtype=int) for n in units}
-        self._uw = {n: np.array(self.unit_watch[n], dtype=int) for n in units}
-        self.constraints_of = {n: [c for c in spec.constraints if c.inputs[0].unit == n] for n in units}
+        self.src_only_of = {n: [(p, srcs) for p, srcs in src_only.items() if p.unit == n] for n in names}
+        self.set_io = {n: units[n].real_io([units[n].ref(p.var) for p in unknowns[self.u_slice[n]]]
+                                           + [units[n].ref(p.var) for p, _ in self.src_only_of[n]]) for n in names}
+        self.src_io = {n: units[n].real_io([units[n].ref(p.var) for p, _ in self.src_only_of[n]]) for n in names}
         self.constraint_index = {}
         for n, cons in self.constraints_of.items():
             if cons:
-                cin = [self.uidx[p] for c in cons for p in c.inputs]
-                cout = [self.oidx[p] for c in cons for p in c.outputs]
-                target = np.array([v for c in cons for v in c.values], dtype=float)
-                rows = [self.unit_outputs[n].index(o) for o in cout]
-                cols = [self.unit_unknowns[n].index(i) for i in cin]
-                self.constraint_index[n] = (np.array(cin), np.array(cout), target, np.ix_(rows, cols))
-        # bonds: U_bond = P @ Y + sources; constraints: Rc @ Y1 = values
-        nu, ny = len(unknowns), len(self.outputs)
+                usl, ysl = self.c_slices[n]
+                target = [float(v) for c in cons for v in c.values]
+                k = usl.stop - usl.start
+                self.constraint_index[n] = (usl, ysl, target, np.ix_(range(k), range(k)))
+        # bonds: U_bond = P @ Y + sources; constraints: Rc @ Y1 = values (row of the constraint's input)
         P = np.zeros((nu, ny))
         Rc = np.zeros((nu, ny))
-        row = 0
         for b in spec.bonds:
             P[self.uidx[b.a_in], self.oidx[b.b_out]] = b.sign
             P[self.uidx[b.b_in], self.oidx[b.a_out]] = -b.sign
-            row += 2
         self.bond_mask = np.zeros(nu, dtype=bool)
-        self.bond_mask[:row] = True
+        self.bond_mask[[self.uidx[p] for p in bond_in]] = True
         self.constraint_values = np.zeros(nu)
         for c in spec.constraints:
-            for o, v in zip(c.outputs, c.values):
-                Rc[row, self.oidx[o]] = 1.0
-                self.constraint_values[row] = v
-                row += 1
+            for i, o, v in zip(c.inputs, c.outputs, c.values):
+                Rc[self.uidx[i], self.oidx[o]] = 1.0
+                self.constraint_values[self.uidx[i]] = v
         self.P, self.Rc = P, Rc
         # residual r = Ru U + Ry (Y0 + Y1)/2 + Rc Y1 - rhs(t)
         self.Ru = np.diag(self.bond_mask.astype(float))
         self.Ry = -P
+        # explicit (Jacobi) inputs U = W [U_prev, Y] + sources: bond rows from P, constraint rows kept
+        self.W = np.zeros((nu, nu + ny))
+        self.W[:, nu:] = P
+        for i in np.flatnonzero(~self.bond_mask):
+            self.W[i, i] = 1.0
         # energy bookkeeping: bond port indices, source conjugates
         self.bond_a = (np.array([self.uidx[b.a_in] for b in spec.bonds], dtype=int),
                        np.array([self.oidx[b.a_out] for b in spec.bonds], dtype=int))
         self.bond_b = (np.array([self.uidx[b.b_in] for b in spec.bonds], dtype=int),
                        np.array([self.oidx[b.b_out] for b in spec.bonds], dtype=int))
         self.source_conj = np.array([self.oidx[src.conjugate] for src in spec.sources], dtype=int)
+        self._source_rows = [(j, self.uidx[src.input]) for j, src in enumerate(self.sources) if src.input in self.uidx]
+        self._sou = None
         self._src_t = None
-        self._plans = {}
+        # the step vectors X[r] = [U, Y] (rows of one array) and the units' exchanges bound to each
+        self.nu, self.ny = nu, ny
+        self.rows = max(2, int(rows))
+        self.X = np.zeros((self.rows, nu + ny))
+        self.Uv = [X[:nu] for X in self.X]
+        self.Yv = [X[nu:] for X in self.X]
+        base, stride = self.X.ctypes.data, self.X.strides[0]
+        bound = {n: units[n].bind([units[n].ref(p.var) for p in unknowns[self.u_slice[n]]],
+                                  [base + r * stride + 8 * self.u_slice[n].start for r in range(self.rows)],
+                                  [units[n].ref(p.var) for p in outputs[self.y_slice[n]]],
+                                  [base + r * stride + 8 * (nu + self.y_slice[n].start) for r in range(self.rows)])
+                 for n in names}
+        #: id of a row's U view -> (row, its Y view, unit name -> bound exchange or None)
+        self._rows = {id(self.Uv[r]): (r, self.Yv[r], {n: None if bound[n] is None else bound[n][r] for n in names})
+                      for r in range(self.rows)}
+        #: per row, the units in ``simulation.order`` as (name, unit, bound exchange or None when the
+        #: unit needs more than one exchange: constraints, source-only inputs, no loaded library)
+        self.order_plans = [[(n, units[n], None if (self.constraints_of[n] or self.src_only_of[n] or bound[n] is None)
+                              else bound[n][r]) for n in spec.order] for r in range(self.rows)]
+        self.Z = self.Yv[0]
+        # the residual's matrices: Ru is the diagonal bond mask; Ry (Y0+Y1)/2 + Rc Y1 regrouped, and the same
+        # acting on two consecutive rows [U_prev, Y0, U, Y1]
+        self._res_mats = (self.bond_mask.astype(float), 0.5 * self.Ry, 0.5 * self.Ry + self.Rc)
+        self._Rpair = np.hstack([np.zeros((nu, nu)), self._res_mats[1], np.diag(self._res_mats[0]), self._res_mats[2]])
+        self._pairs = [None] + [self.X[r - 1:r + 1].reshape(-1) for r in range(1, self.rows)]
 
     # ---------------------------------------------------------------- values
     def source_values(self, t: float) -> np.ndarray:
@@ -139,31 +177,43 @@ class Coupling:
         return self._src_t[1]
 
     def sources_on_unknowns(self, t: float) -> np.ndarray:
-        """Sum of the sources on each unknown input at t (cached for the last t)."""
-        cache = getattr(self, "_sou", None)
-        if cache is not None and cache[0] == t:
-            return cache[1]
-        rows = getattr(self, "_source_rows", None)
-        if rows is None:  # (source, unknown) index pairs, found once (Port hashing is slow on the hot path)
-            rows = self._source_rows = [(j, self.uidx[src.input]) for j, src in enumerate(self.sources)
-                                        if src.input in self.uidx]
+        """Sum of the sources on each unknown input at t (cached; do not modify)."""
+        return self._sources(t)[0]
+
+    def _sources(self, t: float):
+        """(sources on every unknown, the same on the bond inputs only, :meth:`rhs`) at t.
+
+        Constant and step sources are evaluated again only when they can change (at a step's start),
+        sine sources every step.
+        """
+        cache = self._sou
+        if cache is not None and cache[0] <= t < cache[1]:
+            return cache[2]
         vals = [src(t) for src in self.sources]
-        if cache is not None and cache[2] == vals:  # steps and constants: the same values as last step
-            self._sou = (t, cache[1], vals)
-            return cache[1]
         S = np.zeros(len(self.unknowns))
-        for j, i in rows:
+        for j, i in self._source_rows:
             S[i] += vals[j]
-        self._sou = (t, S, vals)
-        return S
+        until = float("inf")
+        for src in self.sources:
+            if src.kind == "step":
+                if t < src.start - 1e-12:
+                    until = min(until, src.start - 1e-12)
+            elif src.kind != "constant":
+                until = t
+        out = (S, S * self.bond_mask, self.constraint_values + S)
+        self._sou = (t, until, out) if until > t else None
+        return out
 
     def rhs(self, t: float) -> np.ndarray:
-        """Sources on the bonded inputs, and the constraint values."""
-        return self.constraint_values + self.sources_on_unknowns(t)
+        """Sources on the bonded inputs, and the constraint values (cached; do not modify)."""
+        return self._sources(t)[2]
 
     def residual(self, U, Y0, Y1, t) -> np.ndarray:
-        if getattr(self, "_res_mats", None) is None:  # Ru is the diagonal bond mask; Ry (Y0+Y1)/2 + Rc Y1 regrouped
-            self._res_mats = (np.diag(self.Ru).copy(), 0.5 * self.Ry, 0.5 * self.Ry + self.Rc)
+        """r = Ru U + Ry (Y0 + Y1)/2 + Rc Y1 - rhs(t): one product when Y0, [U, Y1] are two consecutive step
+        vectors (the rows [U0, Y0, U, Y1] are one contiguous vector)."""
+        r = self.row_of(U, Y1)
+        if r and Y0 is self.Yv[r - 1]:
+            return self._Rpair @ self._pairs[r] - self._sources(t)[2]
         ru, a0, a1 = self._res_mats
         return ru * U + a0 @ Y0 + a1 @ Y1 - self.rhs(t)
 
@@ -171,37 +221,56 @@ class Coupling:
         """Bond inputs from outputs Y (Jacobi prediction); constraint inputs kept from U."""
         return np.where(self.bond_mask, self.P @ Y + self.sources_on_unknowns(t), U)
 
+    def explicit_inputs_into(self, U, Y, t, out) -> None:
+        """:meth:`explicit_inputs` written into ``out``: one product with W when U, Y are one step vector."""
+        r = self.row_of(U, Y)
+        if r is None:
+            out[:] = self.explicit_inputs(U, Y, t)
+            return
+        np.matmul(self.W, self.X[r], out=out)
+        out += self._sources(t)[1]
+
+    def row_of(self, U, Y):
+        """The row r when U, Y are the views of step vector X[r], else None."""
+        hit = self._rows.get(id(U))
+        if hit is not None and U is self.Uv[hit[0]] and Y is hit[1]:
+            return hit[0]
+        return None
+
     # ------------------------------------------------------------ unit calls
     def read_outputs(self, name: str, Y: np.ndarray) -> None:
-        """One fmi2GetReal for the unit's coupled outputs (into Y) and watched variables (into Z)."""
+        """One fmi2GetReal for the unit's coupled and watched outputs (into its slice of Y)."""
         io = self.read_io[name]
         if io.n:
-            vals = self.units[name].read(io)
-            k = len(self._uo[name])
-            Y[self._uo[name]] = vals[:k]
-            self.Z[self._uw[name]] = vals[k:]
+            Y[self.y_slice[name]] = self.units[name].read(io)
 
-    def read_all(self) -> np.ndarray:
-        Y = np.zeros(len(self.outputs))
+    def read_all(self, Y=None) -> np.ndarray:
+        Y = np.zeros(len(self.outputs)) if Y is None else Y
         for n in self.units:
             self.read_outputs(n, Y)
         return Y
 
     def step_unit(self, name: str, t: float, h: float, U: np.ndarray, Y1: np.ndarray) -> None:
-        """Set the unit's held inputs (unknowns from U, sources at t), step it, read its outputs into Y1."""
-        plan = self._plans.get(name)
-        if plan is None:  # everything the hot path needs about the unit, in one lookup
-            rio, k = self.read_io[name], len(self._uo[name])
-            plan = self._plans[name] = (self.units[name], self.set_io[name], rio, self._uu[name], self._uo[name],
-                                        self._uw[name], rio.arr[:k], rio.arr[k:], self.src_only_of[name])
-        unit, io, rio, uu, uo, uw, out_y, out_z, src_only = plan
+        """Set the unit's held inputs (unknowns from U, sources at t), step it, read its outputs into Y1.
+
+        When U and Y1 are the views of a step vector (:attr:`X`) the unit reads and writes them in place.
+        """
+        unit, src_only = self.units[name], self.src_only_of[name]
+        hit = self._rows.get(id(U))
+        b = hit[2][name] if hit is not None and Y1 is hit[1] and U is self.Uv[hit[0]] else None
+        if b is not None:
+            if src_only:
+                unit.write(self.src_io[name], [sum(src(t) for src in srcs) for _, srcs in src_only])
+            unit.exchange_bound(b, t, h)
+            return
+        io, rio = self.set_io[name], self.read_io[name]
+        usl = self.u_slice[name]
         if src_only:
-            io.arr[:] = np.concatenate([U[uu], [sum(src(t) for src in srcs) for _, srcs in src_only]])
+            io.arr[:] = np.concatenate([U[usl], [sum(src(t) for src in srcs) for _, srcs in src_only]])
         elif io.n:
-            U.take(uu, out=io.arr)
-        unit.exchange_step(io, None, t, h, rio)  # fills rio.arr, viewed by out_y and out_z
-        Y1[uo] = out_y
-        self.Z[uw] = out_z
+            io.arr[:] = U[usl]
+        unit.exchange_step(io, None, t, h, rio)  # fills rio.arr
+        Y1[self.y_slice[name]] = rio.arr
 
 
 class CouplingAlgorithm:
@@ -212,7 +281,11 @@ class CouplingAlgorithm:
     U : ndarray
         Held inputs of the last step (the unknowns of :class:`Coupling`).
     Y : ndarray
-        Coupled outputs at the current time.
+        Coupled (and watched) outputs at the current time.
+
+    A step writes its U and Y into the step vector of the coupling that does not
+    hold the current ones (:meth:`_target`), so the previous step's values stay
+    valid as Y0 while the step is taken and nothing is allocated per step.
     """
 
     name = "base"
@@ -220,21 +293,43 @@ class CouplingAlgorithm:
     def __init__(self, coupling: Coupling, tol: float = 1e-11):
         self.c = coupling
         self.tol = tol
-        self.U = np.zeros(len(coupling.unknowns))
+        self.U = coupling.Uv[0]
         self.Y = None
+        self._row = 0     # the step vector holding U and Y
         self._sens = {}
         self._sens_inv = {}
         self.stats = {"probes": 0, "corrections": 0, "jacobian_refreshes": 0, "rollbacks": 0}
 
     def initialize(self, t0: float) -> None:
-        self.Y = self.c.read_all()
-        self.U = self.c.explicit_inputs(self.U, self.Y, t0)
+        c = self.c
+        self.Y = c.read_all(c.Yv[0])
+        c.explicit_inputs_into(c.Uv[0], c.Yv[0], t0, c.Uv[1])
+        c.Uv[0][:] = c.Uv[1]
+        self.U, self._row = c.Uv[0], 0
+        c.Z = self.Y
+
+    def _target(self):
+        """The views (U, Y) of the step vector the next step writes: the row after the current one."""
+        r = self._row + 1
+        if r == self.c.rows:
+            r = 0
+        return self.c.Uv[r], self.c.Yv[r]
 
     def step(self, t: float, h: float):
-        """One macro step from t to t + h; returns (U held, Y at t, Y at t + h)."""
+        """One macro step from t to t + h; returns (U held, Y at t, Y at t + h).
+
+        The returned arrays are the coupling's step vectors: valid until the step after next.
+        """
         Y0 = self.Y
         U, Y1 = self.advance(t, h, Y0)
-        self.U, self.Y = U, Y1
+        r = self.c.row_of(U, Y1)
+        if r is None:  # an algorithm that made its own arrays: into the next row, so the rows stay in step order
+            Ut, Yt = self._target()
+            Ut[:], Yt[:] = U, Y1
+            U, Y1 = Ut, Yt
+            r = self.c.row_of(U, Y1)
+        self.U, self.Y, self._row = U, Y1, r
+        self.c.Z = Y1
         return U, Y0, Y1
 
     def advance(self, t, h, Y0):  # pragma: no cover - abstract
@@ -249,13 +344,18 @@ class CouplingAlgorithm:
         with :meth:`release`.
         """
         states = {n: u.get_state() for n, u in self.c.units.items()}
-        return states, self.U.copy(), None if self.Y is None else self.Y.copy()
+        return states, self.U.copy(), None if self.Y is None else self.Y.copy(), self._row
 
     def restore(self, snap, t: float) -> None:
-        """Return to ``snap`` (taken at time t): unit states, held inputs and outputs."""
-        states, U, Y = snap
+        """Return to ``snap`` (taken at time t): unit states, held inputs and outputs (in their step vector)."""
+        states, U, Y, row = snap
         self._restore(states, t)
-        self.U, self.Y = U.copy(), None if Y is None else Y.copy()
+        self._row = row
+        self.U, self.Y = self.c.Uv[row], self.c.Yv[row]
+        self.U[:] = U
+        if Y is not None:
+            self.Y[:] = Y
+        self.c.Z = self.Y
 
     def release(self, snap) -> None:
         for n, s in snap[0].items():
@@ -294,8 +394,8 @@ class CouplingAlgorithm:
         D = self._sens.get(key)
         if D is None:
             idx_u = self.c.unit_unknowns[name]
-            idx_y = self.c.unit_outputs[name]
-            D = np.zeros((len(idx_y), len(idx_u)))
+            ysl = self.c.y_slice[name]
+            D = np.zeros((ysl.stop - ysl.start, len(idx_u)))
             unit = self.c.units[name]
             for j, iu in enumerate(idx_u):
                 unit.set_state(state, t)
@@ -303,49 +403,89 @@ class CouplingAlgorithm:
                 Up[iu] += 1.0
                 Yp = Y1.copy()
                 self.c.step_unit(name, t, h, Up, Yp)
-                D[:, j] = Yp[idx_y] - Y1[idx_y]
+                D[:, j] = Yp[ysl] - Y1[ysl]
                 self.stats["probes"] += 1
             unit.set_state(state, t)
             self._cache(self._sens, key, D)
         return D
 
     def _constrained_step(self, name, t, h, U, Y1):
-        """Step a unit with constraints: correct its constraint inputs so the constrained outputs hit their values."""
+        """Step a unit with constraints: correct its constraint inputs so the constrained outputs hit their values.
+
+        The unit is linear in its inputs over a step, so the correction with the probed step response
+        S = d y_c / d u_c (cached per step size) meets the constraint to rounding: the unit is stepped
+        once with the held constraint inputs, rolled back and stepped again with the corrected ones.
+        """
         cons = self.c.constraints_of[name]
         if not cons:
             self.c.step_unit(name, t, h, U, Y1)
             return
         unit = self.c.units[name]
         state = unit.snapshot()
-        cin, cout, target, block = self.c.constraint_index[name]
-        self.c.step_unit(name, t, h, U, Y1)
-        miss = Y1[cout] - target
+        usl, ysl, target, block = self.c.constraint_index[name]
+        step_unit = self.c.step_unit
+        step_unit(name, t, h, U, Y1)
+        miss = _constraint_miss(Y1[ysl].tolist(), target, U[usl].tolist(), self.tol)
+        if miss is None:
+            return
         for attempt in range(3):
-            if _within(miss, self.tol, Y1[cout], U[cin]):
-                return
             Sinv = self._sens_inv.get((name, h))
             if Sinv is None:
-                Sinv = np.linalg.inv(self._unit_sensitivity(name, t, h, U, Y1, state)[block])
-                self._cache(self._sens_inv, (name, h), Sinv)
-            U[cin] -= Sinv @ miss
+                inv = np.linalg.inv(self._unit_sensitivity(name, t, h, U, Y1, state)[block])
+                Sinv = self._cache(self._sens_inv, (name, h), (inv, inv.tolist()))
+            _correct(U, usl, Sinv, miss)
             unit.set_state(state, t)
-            self.stats["rollbacks"] += 1
-            self.c.step_unit(name, t, h, U, Y1)
-            self.stats["corrections"] += 1
-            miss = Y1[cout] - target
+            step_unit(name, t, h, U, Y1)
+            miss = _constraint_miss(Y1[ysl].tolist(), target, U[usl].tolist(), self.tol)
+            if miss is None:
+                self.stats["rollbacks"] += attempt + 1
+                self.stats["corrections"] += attempt + 1
+                return
             if attempt == 1:
                 self._sens.pop((name, h), None)
                 self._sens_inv.pop((name, h), None)
+        self.stats["rollbacks"] += 3
+        self.stats["corrections"] += 3
         raise AlgorithmError(f"constraint of unit '{name}' not met at t = {t + h:.10g}: residual "
-                             f"{np.abs(miss).max():.3e}")
+                             f"{max(abs(m) for m in miss):.3e}")
 
 
-def _within(miss, tol, *arrays) -> bool:
-    """max|miss| <= tol * max(1, max|arrays|), on Python floats (the arrays are a few entries long)."""
-    x = miss.tolist()
-    y = [v for a in arrays for v in a.tolist()]
-    m = max(-min(x), max(x)) if x else 0.0
-    return m <= tol * (max(1.0, -min(y), max(y)) if y else 1.0)
+def _constraint_miss(yc, target, uc, tol):
+    """None when the constrained outputs ``yc`` meet ``target`` within tol * max(1, |yc|, |uc|), else the miss.
+
+    Python floats (a constraint has a few entries); a non-finite miss never counts as met."""
+    miss = list(map(float.__sub__, yc, target))
+    m = max(map(abs, miss))
+    if m <= tol * max(1.0, max(map(abs, yc)), max(map(abs, uc))) and math.isfinite(sum(miss)):
+        return None
+    return miss
+
+
+def _within(miss, tol, *values) -> bool:
+    """max|miss| <= tol * max(1, max|values|), on Python floats (a few entries: lists or small arrays).
+
+    A non-finite entry of ``miss`` never counts as within."""
+    x = miss.tolist() if isinstance(miss, np.ndarray) else miss
+    if not x:
+        return True
+    if not math.isfinite(sum(x)):
+        return False
+    scale = 1.0
+    for a in values:
+        if len(a):
+            scale = max(scale, max(map(abs, a.tolist() if isinstance(a, np.ndarray) else a)))
+    return max(map(abs, x)) <= tol * scale
+
+
+def _correct(U, usl, Sinv, miss) -> None:
+    """U[usl] -= Sinv @ miss; ``Sinv`` = (array, nested lists): the clamp's 2 x 2 case on Python floats."""
+    if len(miss) == 2:
+        (a, b), (c, d) = Sinv[1]
+        m0, m1 = miss
+        u0, u1 = U[usl].tolist()
+        U[usl] = (u0 - (a * m0 + b * m1), u1 - (c * m0 + d * m1))
+    else:
+        U[usl] -= Sinv[0] @ np.asarray(miss)
 
 
 class Jacobi(CouplingAlgorithm):
@@ -354,10 +494,14 @@ class Jacobi(CouplingAlgorithm):
     name = "jacobi"
 
     def advance(self, t, h, Y0):
-        U = self.c.explicit_inputs(self.U, Y0, t)
-        Y1 = Y0.copy()
-        for name in self.c.spec.order:
-            self._constrained_step(name, t, h, U, Y1)
+        c = self.c
+        U, Y1 = self._target()
+        c.explicit_inputs_into(self.U, Y0, t, U)
+        for name, unit, bound in c.order_plans[self._row + 1 if self._row + 1 < c.rows else 0]:
+            if bound is not None:   # one exchange in place (the common case)
+                unit.exchange_bound(bound, t, h)
+            else:
+                self._constrained_step(name, t, h, U, Y1)
         return U, Y1
 
 
@@ -367,11 +511,13 @@ class GaussSeidel(CouplingAlgorithm):
     name = "gauss-seidel"
 
     def advance(self, t, h, Y0):
-        U = self.U.copy()
-        Ynew = Y0.copy()
-        for name in self.c.spec.order:
-            mine = self.c.unit_unknowns[name]
-            U[mine] = self.c.explicit_inputs(U, Ynew, t)[mine]  # only this unit's inputs: the others are held
+        c = self.c
+        U, Ynew = self._target()
+        U[:] = self.U
+        Ynew[:] = Y0
+        for name in c.spec.order:
+            mine = c.u_slice[name]
+            U[mine] = c.explicit_inputs(U, Ynew, t)[mine]  # only this unit's inputs: the others are held
             self._constrained_step(name, t, h, U, Ynew)
         return U, Ynew
 
@@ -398,30 +544,33 @@ class Implicit(CouplingAlgorithm):
             if not c.unit_unknowns[name]:
                 continue
             D = self._unit_sensitivity(name, t, h, U, Y1, states[name])
-            dY[np.ix_(c.unit_outputs[name], c.unit_unknowns[name])] = D
+            dY[c.y_slice[name], c.u_slice[name]] = D
         J = c.Ru + (0.5 * c.Ry + c.Rc) @ dY
         self._cache(self._jac, h, J)
         self._cache(self._jac_inv, h, np.linalg.inv(J))  # the Newton correction of every step is one product
         self.stats["jacobian_refreshes"] += 1
         return J
 
-    def _step_all(self, t, h, U, Y0):
-        Y1 = Y0.copy()
+    def _step_all(self, t, h, U, Y1):
         for name in self.c.spec.order:
             self.c.step_unit(name, t, h, U, Y1)
-        return Y1
+
+    def _ok(self, r, U, Y1) -> bool:
+        return _within(r, self.tol, U, Y1.take(self.c.coupled))
 
     def advance(self, t, h, Y0):
         c = self.c
         states = self._save(c.units)
         try:
-            U = self.U.copy()
+            U, Y1 = self._target()
             if h not in self._jac:  # better first guess when nothing is known yet
-                U = c.explicit_inputs(U, Y0, t)
-            Y1 = self._step_all(t, h, U, Y0)
+                c.explicit_inputs_into(self.U, Y0, t, U)
+            else:
+                U[:] = self.U
+            self._step_all(t, h, U, Y1)
             r = c.residual(U, Y0, Y1, t)
             for it in range(self.max_iter):
-                if _within(r, self.tol, U, Y1):
+                if self._ok(r, U, Y1):
                     return U, Y1
                 if it == 2:  # the cached Jacobian does not fit (non-linear unit or changed unit): refresh it
                     self._jac.pop(h, None)
@@ -430,12 +579,12 @@ class Implicit(CouplingAlgorithm):
                         self._sens.pop((name, h), None)
                         self._sens_inv.pop((name, h), None)
                 self._jacobian(t, h, U, Y1, states)
-                U = U - self._jac_inv[h] @ r
+                U -= self._jac_inv[h] @ r
                 self._restore(states, t)
-                Y1 = self._step_all(t, h, U, Y0)
+                self._step_all(t, h, U, Y1)
                 r = c.residual(U, Y0, Y1, t)
                 self.stats["corrections"] += 1
-            if _within(r, self.tol, U, Y1):
+            if self._ok(r, U, Y1):
                 return U, Y1
             raise AlgorithmError(f"interface equations not solved at t = {t:.10g} (residual {np.abs(r).max():.3e} "
                                  f"after {self.max_iter} corrections)")

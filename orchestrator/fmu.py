@@ -7,9 +7,12 @@ call, the simulation time and the status, together with the unit's last log
 messages.
 
 With native units (compiled C, about 1 us per step) the master's own Python
-work is what a macro step costs, so the hot path is lean: :meth:`FmuUnit.exchange_step`
+work is what a macro step costs, so the hot path is lean: :meth:`FmuUnit.exchange_bound`
 does fmi2SetReal -> fmi2DoStep -> fmi2GetReal with fmpy's loaded FMI functions
-on preallocated ctypes buffers (one timing per exchange, not per call), and
+directly on the master's coupling vectors (:meth:`FmuUnit.bind`: the units read
+their inputs from and write their outputs into the rows of one numpy array, no
+copy), :meth:`FmuUnit.exchange_step` does the same on preallocated ctypes buffers
+(one timing per exchange, not per call), and
 :meth:`FmuUnit.snapshot` keeps one rollback state per unit that units which
 overwrite a given state in place (FMI 2.0, fmi2GetFMUstate with a non-NULL
 state: the native units) refresh with one call and no allocation.
@@ -245,6 +248,9 @@ class FmuUnit:
         # ctypes object of the C type): about half the cost of a call through fmpy's prototypes
         self._lean = self._lean_functions()
         self._comp_p = c_void_p(self._comp) if self._lean else None
+        self._h, self._hc = None, None   # the last step size of exchange_bound, as a c_double
+        if self._lean:
+            self._lset, self._lstep, self._lget = (self._lean[f] for f in ("fmi2SetReal", "fmi2DoStep", "fmi2GetReal"))
         #: the unit overwrites a given FMU state in place (our native units say so in generationTool)
         self.reuses_states = "native backend" in (self.md.generationTool or "")
         self._snapshot = None
@@ -328,6 +334,42 @@ class FmuUnit:
         self.calls += 3
         self.time = t + h
         return rio.arr
+
+    def bind(self, in_refs, in_addresses, out_refs, out_addresses):
+        """Zero-copy exchanges on fixed memory, for :meth:`exchange_bound`; None without fmpy's loaded library.
+
+        One exchange per pair of addresses: ``in_addresses[i]`` and ``out_addresses[i]`` hold
+        ``len(in_refs)`` and ``len(out_refs)`` doubles (numpy buffers the caller keeps alive);
+        fmi2SetReal reads the inputs from the first, fmi2GetReal writes the outputs into the
+        second, so the master's coupling vectors need no copy. The value reference arrays are shared.
+        """
+        if self._lean is None:
+            return None
+        ni, no = len(in_refs), len(out_refs)
+        vi, vo = (c_uint * ni)(*[int(r) for r in in_refs]), (c_uint * no)(*[int(r) for r in out_refs])
+        ni_c, no_c = c_size_t(ni), c_size_t(no)
+        return [(vi, ni_c, c_void_p(a), ni, vo, no_c, c_void_p(b), no) for a, b in zip(in_addresses, out_addresses)]
+
+    def exchange_bound(self, b, t: float, h: float) -> None:
+        """fmi2SetReal -> fmi2DoStep -> fmi2GetReal on the memory bound by :meth:`bind` (the hot path)."""
+        comp = self._comp_p
+        t0 = perf_counter()
+        if b[3]:
+            st = self._lset(comp, b[0], b[1], b[2])
+            if st > 1:
+                self._check("fmi2SetReal", st)
+        if h != self._h:
+            self._h, self._hc = h, c_double(h)
+        st = self._lstep(comp, c_double(t), self._hc, _TRUE)
+        if st > 1:
+            self._check("fmi2DoStep", st)
+        if b[7]:
+            st = self._lget(comp, b[4], b[5], b[6])
+            if st > 1:
+                self._check("fmi2GetReal", st)
+        self.call_time += perf_counter() - t0
+        self.calls += 3
+        self.time = t + h
 
     def snapshot(self):
         """The unit's rollback state, refreshed to the current state (owned by the unit: do not free it)."""

@@ -220,6 +220,8 @@ _NUM_END = re.compile(rb"[,\n]")
 def _fixed_e5_to_exponent(s: bytes) -> bytes:
     """``0.0000D...`` (a number 1e-5 <= |x| < 1e-4 as orjson writes it) to repr's ``D....e-05``."""
     parts = s.split(b"0.0000")
+    if len(parts) == 1:
+        return s
     out, prev = [parts[0]], parts[0]
     for p in parts[1:]:
         if (not prev or prev[-1] not in _NOT_BEFORE_E5) and p and p[0] in _E5_LEAD:   # a number starts here
@@ -248,9 +250,8 @@ def _format_rows(block: np.ndarray) -> bytes:
     if a.ndim != 2 or not a.size or _orjson is None or not np.isfinite(a).all():
         return _format_rows_repr(np.atleast_2d(a))
     s = _orjson.dumps(a, option=_orjson.OPT_SERIALIZE_NUMPY)       # b"[[x,y],[z,w]]"
-    s = s[2:-2].replace(b"],[", b"\n") + b"\n"
-    if b"0.0000" in s:
-        s = _fixed_e5_to_exponent(s)
+    s = b"\n".join(s[2:-2].split(b"],[")) + b"\n"                  # (split and join: faster than replace)
+    s = _fixed_e5_to_exponent(s)
     if b"e" in s:
         s = _NEG_EXP1.sub(b"e-0", _POS_EXP.sub(b"e+", s))
     return s
@@ -316,6 +317,19 @@ class CsvWriter:
         self.rows += 1
         if self._n == self.chunk:
             self.flush()
+
+    def append_rows(self, rows) -> None:
+        """Queue many rows (a 2-D array), copied into the chunk; written as the chunk fills."""
+        rows = np.asarray(rows, dtype=float).reshape(-1, self.ncols)
+        i, total = 0, len(rows)
+        while i < total:
+            m = min(self.chunk - self._n, total - i)
+            self._buf[self._n:self._n + m] = rows[i:i + m]
+            self._n += m
+            self.rows += m
+            i += m
+            if self._n == self.chunk:
+                self.flush()
 
     def append_block(self, block) -> None:
         """Queue many rows at once (a 2-D array)."""
@@ -690,6 +704,13 @@ class TimeGrid:
         if k >= self.steps:
             return self.stop
         return k / self._inv if self._inv is not None else k * self.h
+
+    def points(self, k0: int, k1: int) -> list:
+        """``[time(k0), ..., time(k1)]`` as Python floats, computed at once (the same numbers as :meth:`time`)."""
+        k = np.arange(k0, k1 + 1, dtype=float)
+        t = k / self._inv if self._inv is not None else k * self.h
+        t[k >= self.steps] = self.stop
+        return t.tolist()
 
     def step(self, k: int):
         """``(t_k, h_k, t_{k+1})`` of step k."""

@@ -37,7 +37,7 @@ from .algorithms import AlgorithmError, Coupling, make_algorithm
 from .fmu import FmuCallError, FmuUnit
 from .lifecycle import (DEFAULT_MAX_STEPS, CsvWriter, OutputWriteError, RunOutput, TimeGrid, deferred_signals,
                         read_csv, signal_name, stop_requested)
-from .observers import HISTORY_COLUMNS, EnergyMonitor, Recorder, WatchdogSettings, WatchdogStop
+from .observers import HISTORY_COLUMNS, EnergyMonitor, Recorder, StepBuffer, WatchdogSettings, WatchdogStop
 from .system import Port, ScenarioError, SystemSpec, validate_against_fmus
 
 __all__ = ["RunFailed", "RunInterrupted", "FmuDirConflict", "RunResult", "unit_infos", "run_system",
@@ -330,7 +330,7 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
              step_control) -> RunResult:
     """Instantiate, step and finish one run in an opened output folder (see :func:`run_system`)."""
     units = {}
-    recorder = monitor = history = alg = ctrl = None
+    recorder = monitor = history = alg = ctrl = buffer = None
     pos = [0, 0.0]    # complete macro steps, simulation time reached (kept by the step loop)
     error = None      # (status, message, exception)
     started = _time.perf_counter()
@@ -341,13 +341,14 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
             units[name] = FmuUnit(paths[name], name)
         for name, u in spec.units.items():
             units[name].initialize(0.0, u.parameters)
-        coupling = Coupling(spec, units, watch=record + EnergyMonitor.watched(units))
+        coupling = Coupling(spec, units, watch=record + EnergyMonitor.watched(units), rows=STEP_BLOCK + 1)
         alg = make_algorithm(algorithm, coupling)
         alg.initialize(0.0)
         recorder = Recorder(os.path.join(out, "results.csv"), coupling, record, every=record_every)
         recorder.sample(0.0)
         history = CsvWriter(os.path.join(out, "energy_history.csv"), HISTORY_COLUMNS)
         monitor = EnergyMonitor(coupling, units, history=history, watchdog=watchdog)
+        buffer = StepBuffer(coupling, [recorder, monitor], block=STEP_BLOCK)   # smaller while the watchdog asks
         loop = (_time.perf_counter(), sum(u.call_time for u in units.values()), sum(u.calls for u in units.values()))
         if step_control.mode != "fixed":   # the bond residuals choose the steps (explicit algorithms)
             from .step_control import EnergyStepController
@@ -356,8 +357,8 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
             steps = _controlled_steps(alg, ctrl, grid)
         else:
             steps = _fixed_steps(alg, grid)
-        _step_loop(steps, recorder, monitor, output, bar, pos)
-        monitor.flush()                    # the watchdog decides on the last block too
+        _step_loop(steps, buffer, recorder, output, bar, pos)
+        buffer.flush()                     # the watchdog decides on the last block too
     except FmuCallError as exc:
         error = ("failed", str(exc), exc)
     except AlgorithmError as exc:
@@ -378,13 +379,13 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
     finally:
         bar.close(pos[1])
         loop_end = _time.perf_counter()
-        for closer in (recorder.close if recorder else None, monitor.flush if monitor else None,
+        for closer in (buffer.flush if buffer else None, recorder.close if recorder else None,
                        history.close if history else None):
             if closer is None:
                 continue
             try:
                 closer()
-            except OutputWriteError as exc:
+            except (OutputWriteError, WatchdogStop) as exc:   # the steps before the failure, booked now
                 if error is None or error[0] != "failed":
                     error = ("failed", str(exc), exc)
         fmi_time = sum(u.call_time for u in units.values())
@@ -433,6 +434,10 @@ class _Stopped(Exception):
         self.signum = signum
 
 
+#: Steps booked by the observers at once at most (the coupling keeps one more step vector than this;
+#: the energy watchdog asks for smaller blocks, see orchestrator.observers.WATCHDOG_BLOCK).
+STEP_BLOCK = 500
+
 #: Seconds between status updates of energy.json (and flushes of the result rows) while running.
 STATUS_EVERY = 5.0
 #: Seconds between progress refreshes.
@@ -445,10 +450,15 @@ def _fixed_steps(alg, grid):
     Yields ``(h, t1, U, Y0, Y1, last)`` per step, each computed only when the loop asks for it.
     """
     last = grid.steps - 1
-    for k in range(grid.steps):
-        t, h, t1 = grid.step(k)
-        U, Y0, Y1 = alg.step(t, h)
-        yield h, t1, U, Y0, Y1, k == last
+    step = alg.step
+    for k0 in range(0, grid.steps, 4096):     # the communication points a block at a time
+        k1 = min(grid.steps, k0 + 4096)
+        pts = grid.points(k0, k1)
+        for i in range(k1 - k0):
+            k = k0 + i
+            h = grid.final_step if k == grid.n_full else grid.h
+            U, Y0, Y1 = step(pts[i], h)
+            yield h, pts[i + 1], U, Y0, Y1, k == last
 
 
 def _controlled_steps(alg, ctrl, grid):
@@ -482,7 +492,7 @@ def _controlled_steps(alg, ctrl, grid):
         yield h, ctrl.t, U, Y0, Y1, stop - ctrl.t <= 1e-12 * max(1.0, stop)
 
 
-def _step_loop(steps, recorder, monitor, output, bar, pos):
+def _step_loop(steps, buffer, recorder, output, bar, pos):
     """Run ``steps`` (:func:`_fixed_steps` or :func:`_controlled_steps`) through the observers.
 
     Signals are looked at between steps only (the next step is computed after
@@ -495,19 +505,21 @@ def _step_loop(steps, recorder, monitor, output, bar, pos):
     if stop_requested() is not None:
         raise _Stopped(stop_requested())
     k = 0
+    step_complete = buffer.step_complete
+    clock = _time.perf_counter
     for h, t1, U, Y0, Y1, last in steps:
-        recorder.step_complete(k, t1, h, U, Y0, Y1, last=last)
-        monitor.step_complete(k, t1, h, U, Y0, Y1)
+        step_complete(k, t1, h, U, Y0, Y1, last)
         k += 1
         pos[0] = k
         pos[1] = t1
         if stop_requested() is not None:
             raise _Stopped(stop_requested())
-        now = _time.perf_counter()
+        now = clock()
         if now >= next_tick:
             next_tick = now + TICK
             bar.update(t1, now)
             if now >= next_status:
                 next_status = now + STATUS_EVERY
+                buffer.flush()
                 recorder.flush()
                 output.update(t=t1, steps_done=k)

@@ -1,7 +1,9 @@
 r"""Observers of a run: a CSV recorder and the energy monitor.
 
-Both receive ``step_complete(k, t1, h, U, Y0, Y1)`` after every macro step
-(libcosim's observer interface, plus the held inputs and coupled outputs).
+Both receive the complete macro steps a block at a time,
+``block(k, t1, h, U, Y0, Y1, last)`` with one row per step (libcosim's observer
+interface, plus the held inputs and the outputs before and after each step),
+from a :class:`StepBuffer` that copies three rows per step and nothing more.
 
 Energy monitor, per step of size h with held inputs and averaged outputs
 :math:`\bar y = (y(t_k) + y(t_{k+1}))/2`:
@@ -24,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Recorder", "EnergyMonitor", "EnergyWatchdog", "WatchdogSettings", "WatchdogStop", "WATCHDOG_POLICIES",
+__all__ = ["Recorder", "EnergyMonitor", "StepBuffer", "EnergyWatchdog", "WatchdogSettings", "WatchdogStop", "WATCHDOG_POLICIES",
            "watchdog_settings", "bond_energy", "HISTORY_COLUMNS"]
 
 
@@ -40,6 +42,11 @@ DEFAULT_ENERGY_TOLERANCE = 0.1
 DEFAULT_ENERGY_FLOOR = 1e-12
 #: A ``stop`` policy ends the run when the violation exceeds this multiple of the tolerance.
 DEFAULT_STOP_FACTOR = 10.0
+#: The watchdog decides on blocks of WATCHDOG_BLOCK steps (the first block, and every block once a step has
+#: exceeded the tolerance), of WATCHDOG_QUIET_BLOCK steps while the energy created stayed within the tolerance
+#: at every step so far. A run that must stop ends at most one block after the step that stops it (that step
+#: and its time are the ones reported).
+WATCHDOG_BLOCK, WATCHDOG_QUIET_BLOCK = 50, 500
 
 
 def bond_energy(coupling, U, Y0, Y1, h, S):
@@ -249,10 +256,21 @@ class Recorder:
         self._w.append_taken(t, self.c.Z, self.idx)
         self.last_time = t
 
-    def step_complete(self, k, t1, h, U, Y0, Y1, last: bool = False):
-        if last or (k + 1) % self.every == 0:
-            self._w.append_taken(t1, self.c.Z, self.idx)   # = self.sample(t1), one call less per step
-            self.last_time = t1
+    def block(self, k, t1, h, U, Y0, Y1, last: bool = False):
+        """Many steps at once (rows; see :class:`StepBuffer`): their rows go to the CSV's chunk."""
+        if self.every == 1:
+            sel = slice(None)
+        else:
+            sel = (k + 1) % self.every == 0
+            if last:
+                sel[-1] = True
+            if not sel.any():
+                return
+        rows = np.empty((len(t1[sel]), 1 + len(self.idx)))
+        rows[:, 0] = t1[sel]
+        rows[:, 1:] = Y1[sel][:, self.idx]
+        self._w.append_rows(rows)
+        self.last_time = float(rows[-1, 0])
 
     def flush(self):
         self._w.flush()
@@ -264,14 +282,12 @@ class Recorder:
 class EnergyMonitor:
     """Per-bond energy residuals, external supply, constraint work and unit energies (see module docstring).
 
-    Each step only stores the held inputs, the coupled outputs and the unit
-    energies; the bookkeeping is computed vectorised over blocks of steps (on
-    :meth:`report`, and every ``block`` steps), which keeps the per-step cost of
-    the monitor to a few array copies.
+    The bookkeeping is computed vectorised over the blocks of steps the
+    :class:`StepBuffer` hands over (:meth:`block`); the watchdog decides on each
+    block (the master uses blocks of 50 steps while it is active).
     """
 
-    def __init__(self, coupling, units: dict, block: int = 2000, history=None,
-                 watchdog: WatchdogSettings | None = None):
+    def __init__(self, coupling, units: dict, history=None, watchdog: WatchdogSettings | None = None):
         from .system import Port
 
         self.c = coupling
@@ -309,17 +325,7 @@ class EnergyMonitor:
         self.steps = 0
         self._last = coupling.Z[self.eidx].copy()
         self.watchdog = EnergyWatchdog(watchdog or WatchdogSettings("off"), self.bond_names)
-        # the watchdog decides within ``check_every`` steps of a violation (and names that step's time)
-        self.block = min(int(block), 50) if self.watchdog.active else int(block)
-        # the steps of the block, in preallocated arrays (one row copy per array and step)
-        nb = max(1, self.block)
         self._eflat = self.eidx.ravel()
-        self._n = 0
-        self._bt, self._bh = np.empty(nb), np.empty(nb)
-        self._bU = np.empty((nb, len(coupling.unknowns)))
-        self._bY0 = np.empty((nb, len(coupling.outputs)))
-        self._bY1 = np.empty((nb, len(coupling.outputs)))
-        self._bE = np.empty((nb, self._eflat.size))
 
     @staticmethod
     def watched(units: dict):
@@ -328,32 +334,20 @@ class EnergyMonitor:
 
         return [Port(n, v) for n, u in units.items() if all(x in u.vr for x in ENERGY_VARS) for v in ENERGY_VARS]
 
-    def step_complete(self, k, t1, h, U, Y0, Y1):
-        n = self._n
-        self._bt[n] = t1
-        self._bh[n] = h
-        self._bU[n] = U
-        self._bY0[n] = Y0
-        self._bY1[n] = Y1
-        self.c.Z.take(self._eflat, out=self._bE[n])
-        self._n = n = n + 1
-        self.steps += 1
-        if n >= self.block:
-            self._process()
+    def block(self, k, t1, h, U, Y0, Y1, last: bool = False):
+        """Many steps at once (rows; see :class:`StepBuffer`): booked, written and checked by the watchdog."""
+        self._book(t1, h, U, Y0, Y1)
 
-    def _process(self):
-        n = self._n
+    def _book(self, t1, h, U, Y0, Y1):
+        """Book a block of steps (rows); may raise WatchdogStop (after the history rows are written)."""
+        n = len(t1)
         if not n:
             return
         c = self.c
-        t1 = self._bt[:n].copy()
-        h = self._bh[:n].copy()
+        self.steps += n
         t0 = t1 - h
-        U = self._bU[:n].copy()
-        Y0 = self._bY0[:n].copy()
-        Y1 = self._bY1[:n].copy()
         Ybar = 0.5 * (Y0 + Y1)
-        E = self._bE[:n].reshape(n, -1, 3).copy()
+        E = Y1[:, self._eflat].reshape(n, -1, 3)   # the unit energies are watched: they are in Y1
         V = np.column_stack([src.values(t0) for src in c.sources]) if c.sources else np.zeros((len(t1), 0))
         S = V @ self.Mu.T
         dE, _ = bond_energy(c, U, Y0, Y1, h, S)
@@ -374,8 +368,7 @@ class EnergyMonitor:
         total = (Hs - float(self.H0.sum())) + Ed - E_ext
         self.energy_scale = max(self.energy_scale, float(np.abs(Hs).max()), float(np.abs(E_ext).max()),
                                 float(np.abs(Ed).max()))
-        self._last = E[-1]
-        self._n = 0
+        self._last = E[-1].copy()
         self._emit(t1, Hs, E_ext, Ed, cum_bond, total)   # before the watchdog: a failing write must not book twice
         # the watchdog's scale: the energy the system can physically hold or dissipate, its initial energy
         # plus what the sources supplied (H and E_diss also grow with energy the coupling creates)
@@ -394,16 +387,17 @@ class EnergyMonitor:
             for k, v in zip(HISTORY_COLUMNS, (t1, Hs, E_ext, Ed, cum_bond, total)):
                 self.history[k] += np.asarray(v).tolist()
 
-    def flush(self) -> None:
-        """Book the steps still buffered, write their history rows and let the watchdog decide on them;
-        may raise WatchdogStop."""
-        self._process()
+    def next_block(self):
+        """Steps the next block may hold (None: no limit): WATCHDOG_BLOCK for the first block and after a step
+        exceeded the tolerance, WATCHDOG_QUIET_BLOCK while every step so far stayed within it."""
+        if not self.watchdog.active:
+            return None
+        if self.steps and self.watchdog.max_ratio <= 1.0:
+            return WATCHDOG_QUIET_BLOCK
+        return WATCHDOG_BLOCK
 
     def report(self) -> dict:
-        try:
-            self._process()
-        except WatchdogStop:  # recorded in the watchdog's report; the run already ended
-            pass
+        """The run's energy figures (the steps handed over so far: flush the :class:`StepBuffer` first)."""
         units = {}
         for n, row, H0 in zip(self.energy_units, self._last, self.H0):
             units[n] = {"H": float(row[0]), "H0": float(H0), "E_in": float(row[1]), "E_diss": float(row[2]),
@@ -430,3 +424,80 @@ class EnergyMonitor:
         with open(path, "w") as f:
             json.dump(rep, f, indent=1)
         return rep
+
+
+class StepBuffer:
+    """The complete macro steps of a run, handed to the observers a block at a time.
+
+    The held inputs and outputs of the steps are already in the coupling's step
+    vectors (:attr:`orchestrator.algorithms.Coupling.X`: ``rows`` > ``block`` rows,
+    written in step order), so a step costs the buffer two appended floats (its
+    end time and size); every ``block`` steps, on :meth:`flush` and at the end of
+    the run each observer's ``block(k, t1, h, U, Y0, Y1, last)`` books the steps
+    vectorised (rows: steps; Y0 is the previous row's Y). Every observer gets
+    every block even if one of them raises (a failed write, the watchdog); the
+    first such error is raised after.
+
+    Parameters
+    ----------
+    coupling : Coupling
+    observers : sequence
+        Objects with ``block(k, t1, h, U, Y0, Y1, last=False)``.
+    block : int
+        Steps per block (the watchdog decides within a block); at most ``coupling.rows - 1``.
+    """
+
+    def __init__(self, coupling, observers, block: int = 500):
+        if not 1 <= int(block) < coupling.rows:
+            raise ValueError(f"block must be 1 .. {coupling.rows - 1} (the coupling's step vectors); got {block!r}")
+        self.c = coupling
+        self.observers = list(observers)
+        self.max_block = int(block)
+        self.block_size = self._next_block()
+        self._t1, self._h = [], []
+        self._k0 = 0
+        self._row0 = None      # the row of the block's first step
+        self._last = False
+
+    def step_complete(self, k, t1, h, U, Y0, Y1, last: bool = False):
+        t = self._t1
+        c = self.c
+        r = c.row_of(U, Y1)
+        if r is None or (t and r != (self._row0 + len(t)) % c.rows):
+            raise RuntimeError(f"internal error: step {k} is not in the coupling's next step vector")
+        prev = r - 1 if r else c.rows - 1
+        if Y0 is not c.Yv[prev]:     # the outputs before the step, given as a copy
+            c.Yv[prev][:] = Y0
+        if not t:
+            self._k0, self._row0 = k, r
+        t.append(t1)
+        self._h.append(h)
+        self._last = last
+        if len(t) == self.block_size:
+            self.flush()
+
+    def flush(self) -> None:
+        """Hand the buffered steps to every observer; raises the first observer error after all had them."""
+        n = len(self._t1)
+        if not n:
+            return
+        c = self.c
+        rows = np.arange(self._row0 - 1, self._row0 + n) % c.rows
+        X = c.X.take(rows, axis=0)      # the rows before and of the block's steps (one copy per block)
+        t1, h = np.array(self._t1), np.array(self._h)
+        self._t1, self._h = [], []
+        args = (self._k0 + np.arange(n), t1, h, X[1:, :c.nu], X[:-1, c.nu:], X[1:, c.nu:])
+        error = None
+        for obs in self.observers:
+            try:
+                obs.block(*args, last=self._last)
+            except Exception as exc:  # noqa: BLE001 - re-raised below, once every observer has the steps
+                error = error or exc
+        self.block_size = self._next_block()
+        if error is not None:
+            raise error
+
+    def _next_block(self) -> int:
+        """The largest block every observer accepts now (``next_block()``: the watchdog's), at most ``max_block``."""
+        asks = [obs.next_block() for obs in self.observers if hasattr(obs, "next_block")]
+        return max(1, min([self.max_block] + [a for a in asks if a is not None]))

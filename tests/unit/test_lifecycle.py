@@ -346,3 +346,13 @@ def test_status_update_on_a_full_disk_is_a_write_error(tmp_path, monkeypatch):
     with pytest.raises(OutputWriteError, match="cannot write .*energy.json: No space left on device"):
         ro.update(t=1.0)
     ro.release()
+
+
+@pytest.mark.parametrize("stop,h", [(100.0, 0.01), (1.0, 0.3), (0.7, 0.1), (10.0, 0.003), (5.0, 1 / 3)])
+def test_time_grid_points_are_the_times_of_each_step(stop, h):
+    """The step loop takes its communication points a block at a time: the same floats as time(k)."""
+    g = TimeGrid(stop, h, 1e8)
+    assert g.points(0, g.steps) == [g.time(k) for k in range(g.steps + 1)]
+    assert g.points(0, g.steps)[-1] == stop
+    k0 = g.steps // 2
+    assert g.points(k0, g.steps) == [g.time(k) for k in range(k0, g.steps + 1)]
