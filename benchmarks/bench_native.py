@@ -13,9 +13,10 @@ processes counts as little as possible):
    recording and with recording every 100th step (jacobi recording every step
    also with the reference row formatter, ``repr`` of each number), and, on the constraint-free
    system exported as SSP (BeamClamped + Object + Controller), our jacobi
-   against libcosim's fixed-step algorithm on the same native FMUs; targets:
-   jacobi <= 30 us per macro step, implicit <= 2x jacobi, our jacobi faster
-   than libcosim;
+   against libcosim's fixed-step algorithm on the same native FMUs (libcosim in
+   a child process, as it runs by default and with its worker threads confined
+   to one CPU; ours also on one CPU); targets: jacobi <= 30 us per macro step,
+   implicit <= 2x jacobi, our jacobi faster than libcosim;
 3. the size of each FMU (target < 100 KB for the native ones).
 
 Times are CPU time of this process (``time.process_time``: libcosim's worker
@@ -159,7 +160,6 @@ def beam_step(args):
 
 def closed_loop(args):
     steps, h = args.steps, 0.01
-    T = steps * h
     fmu_dir = os.path.join(ROOT, "build", "fmus-native")
     build_fmus(PlantParameters(), 4, fmu_dir, backend="native")
     spec = load_scenario(os.path.join(ROOT, "scenarios", "closed_loop_step.toml"))
@@ -208,25 +208,57 @@ def closed_loop(args):
     clamped = to_clamped(spec)
     paths = {n: os.path.join(fmu_dir, u.fmu) for n, u in clamped.units.items()}
     jc = {every: ours(clamped, "jacobi", every) for every in (1, 100)}
+    cpu0 = sorted(os.sched_getaffinity(0))[0]
+    allowed = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {cpu0})
+    try:
+        jc1 = ours(clamped, "jacobi", 100)
+    finally:
+        os.sched_setaffinity(0, allowed)
     ssp = export_ssp(clamped, paths, os.path.join(tmp, "closed_loop.ssp"))
-    from libcosimpy.CosimExecution import CosimExecution
-    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
-
-    log_output_level(CosimLogLevel.ERROR)
-    theirs = []
-    for _ in range(args.repeat):
-        ex = CosimExecution.from_ssp_file(ssp, step_size=int(round(h * 1e9)))
-        t0, c0 = time.perf_counter(), time.process_time()
-        ex.simulate_until(int(round(T * 1e9)))
-        theirs.append(((time.process_time() - c0) / steps, (time.perf_counter() - t0) / steps))
-        del ex
-    lc, lc_wall = min(theirs)
+    lc, lc_wall = _libcosim(ssp, steps, h, args.repeat, None)
+    lc1, lc1_wall = _libcosim(ssp, steps, h, args.repeat, cpu0)
     print("   constraint-free system (BeamClamped + Object + Controller, the exported SSP), same native FMUs:")
     print(f"   ours jacobi, recording every step     {jc[1][0] * 1e6:7.1f} us/step CPU (wall {jc[1][1] * 1e6:6.1f})")
-    print(f"   ours jacobi, recording every 100th    {jc[100][0] * 1e6:7.1f} us/step CPU (wall {jc[100][1] * 1e6:6.1f})")
-    print(f"   libcosim fixed-step (no observer)     {lc * 1e6:7.1f} us/step CPU (wall {lc_wall * 1e6:6.1f})")
+    print(f"   ours jacobi, recording every 100th    {jc[100][0] * 1e6:7.1f} us/step CPU (wall {jc[100][1] * 1e6:6.1f}); "
+          f"on one CPU {jc1[0] * 1e6:.1f} (wall {jc1[1] * 1e6:.1f})")
+    print(f"   libcosim fixed-step (no observer)     {lc * 1e6:7.1f} us/step CPU (wall {lc_wall * 1e6:6.1f}); "
+          f"its worker threads on one CPU {lc1 * 1e6:.1f} (wall {lc1_wall * 1e6:.1f})")
     print(f"   ours / libcosim = {jc[1][0] / lc:.2f} (recording every step), {jc[100][0] / lc:.2f} (every 100th), "
-          "CPU time (target < 1)")
+          f"CPU time (target < 1); both on one CPU: {jc1[0] / lc1:.2f} (every 100th)")
+
+
+_LIBCOSIM = """
+import sys, time
+from libcosimpy.CosimExecution import CosimExecution
+from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+log_output_level(CosimLogLevel.ERROR)
+ssp, steps, h, repeat = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+out = []
+for _ in range(repeat):
+    ex = CosimExecution.from_ssp_file(ssp, step_size=int(round(h * 1e9)))
+    t0, c0 = time.perf_counter(), time.process_time()
+    ex.simulate_until(int(round(steps * h * 1e9)))
+    out.append(((time.process_time() - c0) / steps, (time.perf_counter() - t0) / steps))
+    del ex
+print(*min(out))
+"""
+
+
+def _libcosim(ssp, steps, h, repeat, cpu):
+    """(CPU s, wall s) per macro step of libcosim's fixed-step algorithm on ``ssp``, best of ``repeat``.
+
+    Run in a child process; ``cpu``: confine it (and its worker threads) to that CPU. On this
+    2-vCPU virtual machine libcosim's per-step hand-over to its worker threads costs tens of
+    microseconds when the other CPU has to be woken, and little on one CPU.
+    """
+    import subprocess
+
+    pre = (lambda: os.sched_setaffinity(0, {cpu})) if cpu is not None else None
+    r = subprocess.run([sys.executable, "-c", _LIBCOSIM, ssp, str(steps), repr(h), str(repeat)], capture_output=True,
+                       text=True, preexec_fn=pre, check=True)
+    cpu_s, wall_s = map(float, r.stdout.split()[-2:])
+    return cpu_s, wall_s
 
 
 def sizes():
