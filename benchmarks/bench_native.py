@@ -79,12 +79,14 @@ def raw_loop(path, steps, h=0.01):
     wio.arr[:] = np.linspace(1e-3, 7e-3, wio.n)
     fs, fd, fg = (u._lean[f] for f in ("fmi2SetReal", "fmi2DoStep", "fmi2GetReal"))
     comp, one = u._comp_p, c_int(1)
-    hc = c_double(h)
+    hc, tc = c_double(h), c_double(0.0)   # preallocated: tc.value = t is cheaper than a new c_double per call
     t = 0.0
     t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         fs(comp, wio.vr, wio.n_c, wio.buf)
-        fd(comp, c_double(t), hc, one)
+        tc.value = t
+        if fd(comp, tc, hc, one):
+            raise RuntimeError(f"{path}: fmi2DoStep at t = {t} failed")
         fg(comp, rio.vr, rio.n_c, rio.buf)
         t += h
     dt = ((time.perf_counter() - t0) / steps, (time.process_time() - c0) / steps)

@@ -88,7 +88,7 @@ def fmi_headers_dir() -> Path:
 
 def compile_flags() -> list:
     """Compiler flags of the shipped binary (C99, position independent, only the FMI functions exported)."""
-    return ["-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra", "-pedantic"]
+    return ["-std=c99", "-O3", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra", "-pedantic"]
 
 
 # ------------------------------------------------------------------ unit data
@@ -434,7 +434,7 @@ debug logging is on); the state of the unit is left unchanged.</p>
 </table>
 <h2>Compiling on another platform</h2>
 <p>sources/ holds the C99 runtime and the unit data; with the FMI 2.0 headers (shipped in sources/ too):
-<code>cc -std=c99 -O2 -shared -fPIC -o {html.escape(root.find('CoSimulation').get('modelIdentifier'))}.so ph_unit.c unit_data.c -lm</code>
+<code>cc -std=c99 -O3 -shared -fPIC -o {html.escape(root.find('CoSimulation').get('modelIdentifier'))}.so ph_unit.c unit_data.c -lm</code>
 (libc and libm only).</p>
 </body></html>
 """

@@ -89,7 +89,7 @@ typedef struct {
 typedef struct {
     double h;
     unsigned long stamp;           /* 0: unused */
-    double *lu;                    /* band n x (kl + ku + 1) or dense n x n, row-major */
+    double *lu;                    /* band n x (2 K + 1) (twisted, see band_lu) or dense n x n, row-major */
     double *dinv;                  /* 1 / U(i, i) of the band LU; the band then holds L and U1 = D^-1 U */
     double *Mb;                    /* M0 + h M1 in band storage (kl, ku; dense: n - 1, n - 1) */
     int *ipiv;                     /* dense pivots */
@@ -107,10 +107,11 @@ typedef struct {
     int nv;
     size_t state_size;
     phState *st;
-    double *work;                  /* scratch: 7 n + 5 k */
+    double *work;                  /* scratch: 7 n + 5 k, then n entries kept zero between steps (B u) */
     phFactor cache[PH_CACHE];
     unsigned long clock;
     const double *m0diag, *pdiag;  /* M0 and P when diagonal (e form), else NULL */
+    int bandK, bandp, bandw;       /* layout of the band factorisation (see phBand) */
 } phInstance;
 
 /* state block views */
@@ -233,70 +234,249 @@ static void dense_solve(const double *a, const int *piv, int n, double *b) {
     }
 }
 
-/* LU without pivoting of a band matrix, row-major band storage a[i w + (j - i + kl)] */
-static int band_lu(double *a, int n, int kl, int ku) {
-    const int w = kl + ku + 1;
-    int i, j, p;
-    for (p = 0; p < n; p++) {
-        const double piv = a[p * w + kl];
-        const int iend = p + kl < n - 1 ? p + kl : n - 1;
-        const int jend = p + ku < n - 1 ? p + ku : n - 1;
+/* ------------------------------------------------- twisted band factorisation
+ * M(h) (band kl, ku; stored as a symmetric band of half-width K = max(kl, ku), row-major,
+ * a[i W + (j - i + K)] = M(i, j), W = 2 K + 1, zero outside the matrix) is factorised by Gaussian
+ * elimination without pivoting in the order
+ *
+ *     top rows 0, 1, ..., p - 1 downwards, bottom rows n - 1, n - 2, ..., p + w upwards,
+ *     then the interface rows p, ..., p + w - 1,
+ *
+ * with w = K: the top and bottom blocks are not coupled to each other, only to the interface, so
+ * every fill-in stays inside the band (a "twisted" or burn-at-both-ends factorisation; for a
+ * symmetric reordering of M the symmetric part stays positive definite, so no pivoting is needed).
+ * Each triangular sweep is then two independent recurrences (top and bottom) run side by side plus
+ * w interface rows: half the latency of one sweep over n rows, and no extra operation.  Entries
+ * eliminated before their row's pivot hold the multipliers (L, unit diagonal); the others hold
+ * U1 = D^-1 U with the reciprocal pivots D^-1 apart.  p = n, w = 0 is the plain LU. */
+typedef struct {
+    int n, K, p, w;
+} phBand;
+
+/* position of row i in the elimination order */
+static int tw_rank(const phBand *b, int i) {
+    if (i < b->p) return i;
+    if (i >= b->p + b->w) return b->p + (b->n - 1 - i);
+    return b->n - b->w + (i - b->p);
+}
+
+/* row eliminated at position s */
+static int tw_row(const phBand *b, int s) {
+    if (s < b->p) return s;
+    if (s < b->n - b->w) return b->n - 1 - (s - b->p);
+    return b->p + (s - (b->n - b->w));
+}
+
+static phBand tw_layout(int n, int K) {
+    phBand b;
+    b.n = n;
+    b.K = K;
+    if (K >= 1 && K <= 4 && n >= 4 * K + 8) {   /* two recurrences of at least K + 4 rows each */
+        b.w = K;
+        b.p = (n - K) / 2;
+    } else {                                   /* plain LU: small or wide matrices */
+        b.w = 0;
+        b.p = n;
+    }
+    return b;
+}
+
+/* 0 on success, -1 on a zero or non-finite pivot */
+static int band_lu(const phBand *b, double *a, double *dinv) {
+    const int n = b->n, K = b->K, W = 2 * K + 1;
+    int s, r, c;
+    for (s = 0; s < n; s++) {
+        const int q = tw_row(b, s);
+        const int lo = q - K > 0 ? q - K : 0, hi = q + K < n - 1 ? q + K : n - 1;
+        const double *aq = a + q * W + K - q;   /* aq[j] = A(q, j) */
+        const double piv = aq[q];
         if (!(fabs(piv) > 0.0) || !isfinite(piv)) return -1;
-        for (i = p + 1; i <= iend; i++) {
-            double *ai = a + i * w + kl - i;   /* ai[j] = A(i, j) */
-            const double *ap = a + p * w + kl - p;
-            const double l = ai[p] / piv;
-            ai[p] = l;
-            for (j = p + 1; j <= jend; j++) ai[j] -= l * ap[j];
+        for (r = lo; r <= hi; r++) {
+            double *ar = a + r * W + K - r;
+            double l;
+            if (r == q || tw_rank(b, r) < s) continue;
+            l = ar[q] / piv;
+            ar[q] = l;
+            for (c = lo; c <= hi; c++)
+                if (c != q && tw_rank(b, c) > s) {
+                    if (c - r > K || r - c > K) return -1;   /* cannot happen for w >= K; never write outside */
+                    ar[c] -= l * aq[c];
+                }
         }
+    }
+    for (r = 0; r < n; r++) {   /* U = D U1 with a unit upper factor U1 */
+        double *ar = a + r * W + K - r;
+        const int lo = r - K > 0 ? r - K : 0, hi = r + K < n - 1 ? r + K : n - 1, s0 = tw_rank(b, r);
+        dinv[r] = 1.0 / ar[r];
+        for (c = lo; c <= hi; c++)
+            if (c != r && tw_rank(b, c) > s0) ar[c] *= dinv[r];
     }
     return 0;
 }
 
-static void band_solve(const double *a, const double *dinv, int n, int kl, int ku, double *b) {
-    const int w = kl + ku + 1;
-    int i, j;
-    if (kl <= 4 && ku <= 4) {
-        /* narrow band: the last unknowns stay in registers (no store-to-load round trip on the critical
-         * path), older terms are summed first and the newest one last */
-        double p1 = 0.0, p2 = 0.0, p3 = 0.0, p4 = 0.0;   /* b[i-1] .. b[i-4] (forward), b[i+1] .. (backward) */
-        for (i = 0; i < n; i++) {
-            const double *ai = a + i * w + kl;         /* ai[-q] = L(i, i - q) */
-            double t = b[i];
-            if (kl >= 4 && i >= 4) t -= ai[-4] * p4;
-            if (kl >= 3 && i >= 3) t -= ai[-3] * p3;
-            if (kl >= 2 && i >= 2) t -= ai[-2] * p2;
-            if (kl >= 1 && i >= 1) t -= ai[-1] * p1;
-            b[i] = t;
-            p4 = p3; p3 = p2; p2 = p1; p1 = t;
+/* The right-hand side of row i of the forward sweep: b[i], or for the step (m0 != NULL)
+ * m0[i] s0[i] + hh r[i], with a copy of s0[i] kept in bk[i] and of the right-hand side in rh[i] (if rh). */
+#define TW_RHS(i) (m0 ? tw_rhs(m0, s0, r, hh, bk, rh, i) : b[i])
+
+static double tw_rhs(const double *m0, const double *s0, const double *r, double hh, double *bk, double *rh, int i) {
+    const double v = m0[i] * s0[i] + hh * r[i];
+    bk[i] = s0[i];
+    if (rh) rh[i] = v;
+    return v;
+}
+
+/* The forward sweep L y = rhs (into y; y may be b) for K <= 4: each recurrence keeps its last K unknowns
+ * in registers (older terms first, the newest one last: one multiply-add per row on the critical path) */
+static inline void tw_forward_k(const phBand *bd, const double *a, const double *b, const double *m0,
+                                const double *s0, const double *r, double hh, double *bk, double *rh, double *y,
+                                const int K) {
+    const int n = bd->n, W = 2 * K + 1, p = bd->p, w = bd->w, nb = n - p - w;
+    int i, j, c;
+    double t1 = 0.0, t2 = 0.0, t3 = 0.0, t4 = 0.0;   /* y[i-1] .. y[i-4] of the top recurrence */
+    double u1 = 0.0, u2 = 0.0, u3 = 0.0, u4 = 0.0;   /* y[i+1] .. y[i+4] of the bottom one */
+    for (j = 0; j < p || j < nb; j++) {
+        if (j < p) {
+            const double *ai = a + j * W + K;         /* ai[-q] = L(j, j - q), zero outside the matrix */
+            double t = TW_RHS(j);
+            if (K >= 4) t -= ai[-4] * t4;
+            if (K >= 3) t -= ai[-3] * t3;
+            if (K >= 2) t -= ai[-2] * t2;
+            t -= ai[-1] * t1;
+            y[j] = t;
+            t4 = t3; t3 = t2; t2 = t1; t1 = t;
         }
-        p1 = p2 = p3 = p4 = 0.0;
-        for (i = n - 1; i >= 0; i--) {
-            const double *ai = a + i * w + kl;         /* ai[q] = U1(i, i + q), unit diagonal */
-            double t = b[i] * dinv[i];
-            if (ku >= 4 && i + 4 < n) t -= ai[4] * p4;
-            if (ku >= 3 && i + 3 < n) t -= ai[3] * p3;
-            if (ku >= 2 && i + 2 < n) t -= ai[2] * p2;
-            if (ku >= 1 && i + 1 < n) t -= ai[1] * p1;
-            b[i] = t;
-            p4 = p3; p3 = p2; p2 = p1; p1 = t;
+        if (j < nb) {
+            const int ib = n - 1 - j;
+            const double *ai = a + ib * W + K;        /* ai[q] = L(ib, ib + q) */
+            double t = TW_RHS(ib);
+            if (K >= 4) t -= ai[4] * u4;
+            if (K >= 3) t -= ai[3] * u3;
+            if (K >= 2) t -= ai[2] * u2;
+            t -= ai[1] * u1;
+            y[ib] = t;
+            u4 = u3; u3 = u2; u2 = u1; u1 = t;
         }
-        return;
     }
+    for (i = p; i < p + w; i++) {   /* interface: every neighbour in the top, the bottom or before it */
+        const double *ai = a + i * W + K - i;
+        double t = TW_RHS(i);
+        for (c = i - K; c < i; c++) t -= ai[c] * y[c];
+        for (c = p + w; c <= i + K && c < n; c++) t -= ai[c] * y[c];
+        y[i] = t;
+    }
+}
+#undef TW_RHS
+
+/* The backward sweep U1 x = D^-1 y in place (y = x).  For the step (s0 != NULL, no constraint): the
+ * midpoint is sm = x, or sm = base + x (refinement: base += x); the new state s1 = 2 sm - s0 overwrites s0
+ * and its energy sum_i s1[i] (pd[i] s1[i]) is returned (one partial sum per recurrence). */
+#define TW_NEW_STATE(i, t, acc)                                              \
+    if (s0) {                                                                \
+        const double v = base ? base[i] + (t) : (t), s1 = 2.0 * v - s0[i];   \
+        if (base) base[i] = v;                                               \
+        s0[i] = s1;                                                          \
+        acc += s1 * (pd[i] * s1);                                            \
+    }
+
+static inline double tw_backward_k(const phBand *bd, const double *a, const double *dinv, double *x, double *base,
+                                   double *s0, const double *pd, const int K) {
+    const int n = bd->n, W = 2 * K + 1, p = bd->p, w = bd->w, nb = n - p - w;
+    int i, j, c;
+    double t1, t2, t3, t4, u1, u2, u3, u4, ht = 0.0, hb = 0.0, hi = 0.0;
+    for (i = p + w - 1; i >= p; i--) {   /* interface first: its later rows only */
+        const double *ai = a + i * W + K - i;
+        double t = x[i] * dinv[i];
+        for (c = p + w - 1; c > i; c--) t -= ai[c] * x[c];
+        x[i] = t;
+        TW_NEW_STATE(i, t, hi)
+    }
+    /* windows: x[i+1] .. x[i+4] of the top recurrence, x[i-1] .. x[i-4] of the bottom one (interface or 0) */
+    t1 = p < n ? x[p] : 0.0;
+    t2 = p + 1 < n && w > 1 ? x[p + 1] : 0.0;
+    t3 = p + 2 < n && w > 2 ? x[p + 2] : 0.0;
+    t4 = p + 3 < n && w > 3 ? x[p + 3] : 0.0;
+    u1 = w > 0 ? x[p + w - 1] : 0.0;
+    u2 = w > 1 ? x[p + w - 2] : 0.0;
+    u3 = w > 2 ? x[p + w - 3] : 0.0;
+    u4 = w > 3 ? x[p + w - 4] : 0.0;
+    for (j = 0; j < p || j < nb; j++) {
+        if (j < p) {
+            const int it = p - 1 - j;
+            const double *ai = a + it * W + K;        /* ai[q] = U1(it, it + q) */
+            double t = x[it] * dinv[it];
+            if (K >= 4) t -= ai[4] * t4;
+            if (K >= 3) t -= ai[3] * t3;
+            if (K >= 2) t -= ai[2] * t2;
+            t -= ai[1] * t1;
+            x[it] = t;
+            t4 = t3; t3 = t2; t2 = t1; t1 = t;
+            TW_NEW_STATE(it, t, ht)
+        }
+        if (j < nb) {
+            const int ib = p + w + j;
+            const double *ai = a + ib * W + K;        /* ai[-q] = U1(ib, ib - q) */
+            double t = x[ib] * dinv[ib];
+            if (K >= 4) t -= ai[-4] * u4;
+            if (K >= 3) t -= ai[-3] * u3;
+            if (K >= 2) t -= ai[-2] * u2;
+            t -= ai[-1] * u1;
+            x[ib] = t;
+            u4 = u3; u3 = u2; u2 = u1; u1 = t;
+            TW_NEW_STATE(ib, t, hb)
+        }
+    }
+    return (ht + hb) + hi;
+}
+#undef TW_NEW_STATE
+
+/* the sweeps compiled for each half-width K <= 4 (K a constant in each) */
+static void tw_forward(const phBand *bd, const double *a, const double *b, const double *m0, const double *s0,
+                       const double *r, double hh, double *bk, double *rh, double *y) {
+    switch (bd->K) {
+    case 1: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 1); break;
+    case 2: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 2); break;
+    case 3: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 3); break;
+    default: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 4); break;
+    }
+}
+
+static double tw_backward(const phBand *bd, const double *a, const double *dinv, double *x, double *base,
+                          double *s0, const double *pd) {
+    switch (bd->K) {
+    case 1: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 1);
+    case 2: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 2);
+    case 3: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 3);
+    default: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 4);
+    }
+}
+
+/* generic sweeps (K > 4: plain LU order) */
+static void band_solve_wide(const phBand *bd, const double *a, const double *dinv, double *b) {
+    const int n = bd->n, K = bd->K, W = 2 * K + 1;
+    int i, j;
     for (i = 0; i < n; i++) {
-        const double *ai = a + i * w + kl - i;
-        const int j0 = i - kl > 0 ? i - kl : 0;
+        const double *ai = a + i * W + K - i;
+        const int j0 = i - K > 0 ? i - K : 0;
         double t = b[i];
         for (j = j0; j < i; j++) t -= ai[j] * b[j];
         b[i] = t;
     }
     for (i = n - 1; i >= 0; i--) {   /* the newest unknown last: one multiply-add on the critical path */
-        const double *ai = a + i * w + kl - i;   /* unit upper factor U1 */
-        const int j1 = i + ku < n - 1 ? i + ku : n - 1;
+        const double *ai = a + i * W + K - i;
+        const int j1 = i + K < n - 1 ? i + K : n - 1;
         double t = b[i] * dinv[i];
         for (j = j1; j > i; j--) t -= ai[j] * b[j];
         b[i] = t;
     }
+}
+
+static void band_solve(const phBand *bd, const double *a, const double *dinv, double *b) {
+    if (bd->K > 4) {
+        band_solve_wide(bd, a, dinv, b);
+        return;
+    }
+    tw_forward(bd, a, b, NULL, NULL, NULL, 0.0, NULL, NULL, b);
+    (void)tw_backward(bd, a, dinv, b, NULL, NULL, NULL);
 }
 
 /* y = A x for A in band storage (kl, ku) */
@@ -317,9 +497,19 @@ static void band_apply(const double *a, int n, int kl, int ku, const double *x, 
     }
 }
 
-static void m_solve(const phUnitData *d, const phFactor *f, double *b) {
-    if (d->pivot) dense_solve(f->lu, f->ipiv, d->n, b);
-    else band_solve(f->lu, f->dinv, d->n, d->kl, d->ku, b);
+static phBand band_of(const phInstance *inst) {
+    phBand b;
+    b.n = inst->d->n;
+    b.K = inst->bandK;
+    b.p = inst->bandp;
+    b.w = inst->bandw;
+    return b;
+}
+
+static void m_solve(const phInstance *inst, const phFactor *f, double *b) {
+    const phBand bd = band_of(inst);
+    if (inst->d->pivot) dense_solve(f->lu, f->ipiv, inst->d->n, b);
+    else band_solve(&bd, f->lu, f->dinv, b);
 }
 
 /* band widths of the stored M(h), N(h) */
@@ -329,7 +519,8 @@ static int band_ku(const phUnitData *d) { return d->pivot ? d->n - 1 : d->ku; }
 /* Factorise M(h) (and the Schur complement of the constraint); NULL with a logged reason on failure */
 static phFactor *factor(phInstance *inst, double h) {
     const phUnitData *d = inst->d;
-    const int n = d->n, k = d->k, w = d->pivot ? n : d->kl + d->ku + 1;
+    const int n = d->n, k = d->k, w = d->pivot ? n : 2 * inst->bandK + 1;
+    const phBand bd = band_of(inst);
     phFactor *f = NULL;
     int t, i, j;
     for (i = 0; i < PH_CACHE; i++)
@@ -373,29 +564,21 @@ static phFactor *factor(phInstance *inst, double h) {
             for (col = r - bkl > 0 ? r - bkl : 0; col <= (r + band_ku(d) < n - 1 ? r + band_ku(d) : n - 1); col++) {
                 const double v = f->Mb[r * bw + (col - r + bkl)];
                 if (d->pivot) f->lu[r * n + col] = v;
-                else f->lu[r * w + (col - r + d->kl)] = v;
+                else f->lu[r * w + (col - r + inst->bandK)] = v;
             }
     }
-    if ((d->pivot ? dense_lu(f->lu, f->ipiv, n) : band_lu(f->lu, n, d->kl, d->ku)) != 0) {
+    if ((d->pivot ? dense_lu(f->lu, f->ipiv, n) : band_lu(&bd, f->lu, f->dinv)) != 0) {
         factor_release(f);
         logMessage(inst, fmi2Error, "fmi2DoStep: the step matrix for h = %.17g is singular or not finite.", h);
         return NULL;
     }
-    if (!d->pivot)   /* U = D U1 with unit upper U1: the backward sweep then has one multiply-add per row on
-                      * its critical path, like the forward one */
-        for (i = 0; i < n; i++) {
-            double *ui = f->lu + i * w + d->kl;   /* ui[q] = U(i, i + q) */
-            int q;
-            f->dinv[i] = 1.0 / ui[0];
-            for (q = 1; q <= d->ku && i + q < n; q++) ui[q] *= f->dinv[i];
-        }
     if (k > 0) {
         double *col = inst->work;
         for (j = 0; j < k; j++) {   /* Z(:, j) = M^-1 G(:, j) */
             double *z = f->Z + (size_t)j * (size_t)n;
             for (t = 0; t < d->G.nnz; t++)
                 if (d->G.col[t] == j) z[d->G.row[t]] += d->G.val[t];
-            m_solve(d, f, z);
+            m_solve(inst, f, z);
         }
         for (j = 0; j < k; j++) {   /* S(:, j) = Gc Z(:, j) */
             memset(col, 0, sizeof(double) * (size_t)k);
@@ -414,12 +597,11 @@ static phFactor *factor(phInstance *inst, double h) {
 }
 
 /* Solve [M, -G; Gc, 0] [s; hl] = [r1; r2] (r2 NULL means 0); s and r1 may alias; tmp has k entries */
-static void kkt_solve(const phUnitData *d, const phFactor *f, const double *r1, const double *r2,
-                      double *s, double *hl, double *tmp) {
+/* the constraint part of kkt_solve: s = M^-1 r1 on entry */
+static void kkt_correct(const phUnitData *d, const phFactor *f, const double *r2, double *s, double *hl,
+                        double *tmp) {
     const int n = d->n, k = d->k;
     int i, j;
-    if (s != r1) memcpy(s, r1, sizeof(double) * (size_t)n);
-    m_solve(d, f, s);
     if (k == 0) return;
     for (i = 0; i < k; i++) tmp[i] = r2 ? r2[i] : 0.0;
     coo_apply(&d->Gc, s, tmp, -1.0);
@@ -428,6 +610,37 @@ static void kkt_solve(const phUnitData *d, const phFactor *f, const double *r1, 
         const double *z = f->Z + (size_t)j * (size_t)n;
         hl[j] = tmp[j];
         for (i = 0; i < n; i++) s[i] += z[i] * tmp[j];
+    }
+}
+
+static void kkt_solve(const phInstance *inst, const phFactor *f, const double *r1, const double *r2,
+                      double *s, double *hl, double *tmp) {
+    if (s != r1) memcpy(s, r1, sizeof(double) * (size_t)inst->d->n);
+    m_solve(inst, f, s);
+    kkt_correct(inst->d, f, r2, s, hl, tmp);
+}
+
+/* d->refine steps of iterative refinement of the midpoint system with the same factors:
+ * r = rhs - M sm (+ G hl), r2 = c2 - Gc sm, [sm; hl] += KKT^-1 [r; r2]; r, dhl (k) and tmp (2 k) are scratch */
+static void refine_midpoint(const phInstance *inst, const phFactor *f, const double *rhs, const double *c2,
+                            double *sm, double *hl, double *r, double *dhl, double *tmp) {
+    const phUnitData *d = inst->d;
+    const int n = d->n, k = d->k;
+    int i, it;
+    for (it = 0; it < d->refine; it++) {
+        band_apply(f->Mb, n, band_kl(d), band_ku(d), sm, r);
+        for (i = 0; i < n; i++) r[i] = rhs[i] - r[i];
+        if (k) {
+            double *r2 = tmp + k;
+            coo_apply(&d->G, hl, r, 1.0);
+            for (i = 0; i < k; i++) r2[i] = c2[i];
+            coo_apply(&d->Gc, sm, r2, -1.0);
+            kkt_solve(inst, f, r, r2, r, dhl, tmp);
+            for (i = 0; i < k; i++) hl[i] += dhl[i];
+        } else {
+            kkt_solve(inst, f, r, NULL, r, dhl, tmp);
+        }
+        for (i = 0; i < n; i++) sm[i] += r[i];
     }
 }
 
@@ -503,7 +716,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     inst->state_size = sizeof(phState) + nvalues * sizeof(double);
     inst->name = (char *)malloc(strlen(instanceName) + 1);
     inst->st = (phState *)calloc(1, inst->state_size);
-    inst->work = (double *)calloc(7 * (size_t)d->n + 5 * (size_t)d->k + 1, sizeof(double));
+    inst->work = (double *)calloc(8 * (size_t)d->n + 5 * (size_t)d->k + 1, sizeof(double));
     if (inst->name == NULL || inst->st == NULL || inst->work == NULL) {
         free(inst->name);
         free(inst->st);
@@ -521,6 +734,12 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     inst->st->nvalues = (int)nvalues;
     inst->m0diag = diagonal_of(&d->M0, d->n);
     inst->pdiag = diagonal_of(&d->P, d->n);
+    if (!d->pivot) {
+        const phBand bd = tw_layout(d->n, d->kl > d->ku ? d->kl : d->ku);
+        inst->bandK = bd.K;
+        inst->bandp = bd.p;
+        inst->bandw = bd.w;
+    }
     reset_state(inst);
     return inst;
 }
@@ -938,6 +1157,84 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
     return fmi2Error;
 }
 
+/* The step on the band path (M0 and P diagonal, no refinement), in as few passes over the unknowns as
+ * possible: the right-hand side M0 s0 + (h/2) B u is formed inside the forward sweep (B u is kept in a
+ * buffer that is zero outside the rows of B), and without a constraint the new state s1 = 2 sm - s0
+ * and its energy H = 1/2 s1^T P s1 are formed inside the backward sweep.  s0 is overwritten there, so a
+ * copy of it is kept (written during the forward sweep) for a refused step.  A state entry that is not
+ * finite makes its term s1[i] (P[i] s1[i]) and so H non-finite, so checking H checks s1. */
+static fmi2Status band_step(phInstance *inst, const phFactor *f, double t, double h) {
+    const phUnitData *d = inst->d;
+    phState *st = inst->st;
+    const phBand bd = band_of(inst);
+    const int n = d->n, k = d->k;
+    double *s0 = S_OF(st, d), *u = U_OF(st, d);
+    double *sm = inst->work, *bk = sm + n, *rh = bk + n, *r = rh + n, *ym = r + n;   /* ym: m <= n entries */
+    double *hl = inst->work + 7 * (size_t)n, *dhl = hl + k, *c2 = dhl + k, *tmp = c2 + k;
+    double *bu = inst->work + 7 * (size_t)n + 5 * (size_t)k;
+    double H, E_in, E_diss;
+    int i, q;
+    for (q = 0; q < d->B.nnz; q++) bu[d->B.row[q]] += d->B.val[q] * u[d->B.col[q]];
+    if (k) {
+        memset(c2, 0, sizeof(double) * (size_t)k);
+        coo_apply(&d->Gc, s0, c2, 0.5);
+    }
+    tw_forward(&bd, f->lu, NULL, inst->m0diag, s0, bu, 0.5 * h, bk, d->refine ? rh : NULL, sm);
+    for (q = 0; q < d->B.nnz; q++) bu[d->B.row[q]] = 0.0;
+    if (k == 0 && d->refine == 0) {
+        H = 0.5 * tw_backward(&bd, f->lu, f->dinv, sm, NULL, s0, inst->pdiag);
+    } else if (k == 0) {   /* refinement: the residual from M0 (diagonal) and M1, the last sweep fused */
+        int it;
+        (void)tw_backward(&bd, f->lu, f->dinv, sm, NULL, NULL, NULL);
+        H = 0.0;
+        for (it = 0; it < d->refine; it++) {
+            memset(r, 0, sizeof(double) * (size_t)n);
+            coo_apply(&d->M1, sm, r, 1.0);
+            for (i = 0; i < n; i++) r[i] = rh[i] - (inst->m0diag[i] * sm[i] + h * r[i]);
+            tw_forward(&bd, f->lu, r, NULL, NULL, NULL, 0.0, NULL, NULL, r);
+            if (it + 1 < d->refine) {
+                (void)tw_backward(&bd, f->lu, f->dinv, r, NULL, NULL, NULL);
+                for (i = 0; i < n; i++) sm[i] += r[i];
+            } else {
+                H = 0.5 * tw_backward(&bd, f->lu, f->dinv, r, sm, s0, inst->pdiag);
+            }
+        }
+    } else {   /* the constraint correction and its refinement need the whole of M^-1 rhs first */
+        double h4[4] = {0.0, 0.0, 0.0, 0.0};
+        (void)tw_backward(&bd, f->lu, f->dinv, sm, NULL, NULL, NULL);
+        kkt_correct(d, f, c2, sm, hl, tmp);
+        refine_midpoint(inst, f, rh, c2, sm, hl, r, dhl, tmp);
+        for (i = 0; i < n; i++) {
+            const double s1 = 2.0 * sm[i] - s0[i];
+            s0[i] = s1;
+            h4[i & 3] += s1 * (inst->pdiag[i] * s1);
+        }
+        H = 0.5 * ((h4[0] + h4[1]) + (h4[2] + h4[3]));
+    }
+    memset(ym, 0, sizeof(double) * (size_t)d->m);
+    coo_apply(&d->Yo, sm, ym, 1.0);
+    {
+        double pw = 0.0;
+        for (i = 0; i < d->m; i++) pw += ym[i] * u[i];
+        E_in = st->E_in + h * pw;
+    }
+    E_diss = d->D.nnz ? st->E_diss + h * coo_quad(&d->D, sm) : st->E_diss;
+    for (i = 0; i < k; i++) hl[i] = 2.0 * hl[i] / h;
+    if (!isfinite(H) || !all_finite(hl, k) || !isfinite(E_in) || !isfinite(E_diss)) {
+        memcpy(s0, bk, sizeof(double) * (size_t)n);
+        logMessage(inst, fmi2Error, "fmi2DoStep: the step from t = %.16g with h = %.16g overflows (the state or its "
+                   "energy would not be finite); step refused, state unchanged.", t, h);
+        return fmi2Error;
+    }
+    if (k) memcpy(LAM_OF(st, d), hl, sizeof(double) * (size_t)k);
+    st->H = H;
+    st->E_in = E_in;
+    st->E_diss = E_diss;
+    st->time = t + h;
+    fill_outputs(d, st);
+    return fmi2OK;
+}
+
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
                       fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
     phInstance *inst = (phInstance *)c;
@@ -947,7 +1244,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     const double t = currentCommunicationPoint, h = communicationStepSize;
     double *s0, *u, *rhs, *s1, *r, *sm, *hl, *dhl, *c2, *tmp, *ym;
     double H, E_in, E_diss;
-    int i, it, n, k;
+    int i, n, k;
     (void)noSetFMUStatePriorToCurrentPoint;
     ASSERT_STATE(DoStep);
     d = inst->d;
@@ -972,6 +1269,8 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     }
     f = factor(inst, h);
     if (f == NULL) return fmi2Error;
+    if (!d->pivot && inst->m0diag && inst->pdiag && inst->bandK <= 4)
+        return band_step(inst, f, t, h);
     rhs = inst->work;
     s1 = rhs + n;
     r = s1 + n;
@@ -996,22 +1295,8 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
         memset(c2, 0, sizeof(double) * (size_t)k);
         coo_apply(&d->Gc, s0, c2, 0.5);
     }
-    kkt_solve(d, f, rhs, c2, sm, hl, tmp);
-    for (it = 0; it < d->refine; it++) {   /* iterative refinement with the same factors */
-        band_apply(f->Mb, n, band_kl(d), band_ku(d), sm, r);
-        for (i = 0; i < n; i++) r[i] = rhs[i] - r[i];
-        if (k) {
-            double *r2 = tmp + k;
-            coo_apply(&d->G, hl, r, 1.0);
-            for (i = 0; i < k; i++) r2[i] = c2[i];
-            coo_apply(&d->Gc, sm, r2, -1.0);
-            kkt_solve(d, f, r, r2, r, dhl, tmp);
-            for (i = 0; i < k; i++) hl[i] += dhl[i];
-        } else {
-            kkt_solve(d, f, r, NULL, r, dhl, tmp);
-        }
-        for (i = 0; i < n; i++) sm[i] += r[i];
-    }
+    kkt_solve(inst, f, rhs, c2, sm, hl, tmp);
+    refine_midpoint(inst, f, rhs, c2, sm, hl, r, dhl, tmp);
     for (i = 0; i < n; i++) s1[i] = 2.0 * sm[i] - s0[i];
     /* energy accounts from the midpoint */
     memset(ym, 0, sizeof(double) * (size_t)d->m);
