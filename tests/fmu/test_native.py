@@ -61,6 +61,31 @@ def test_native_energy_balance_from_outputs(pairs, name):
     assert np.all(np.diff(E_diss) >= 0)
 
 
+def test_native_beam_without_refinement_equals_pythonfmu(tmp_path):
+    """N = 100 (400 unknowns): the runtime's fused path without refinement (the Python stepper refines only
+    dense systems) and the twisted band factorisation over long recurrences, against the pythonfmu Beam."""
+    from fmus.parameters import PlantParameters
+    from orchestrator.build import build_fmus
+
+    nat_path = build_fmus(PlantParameters(N=100), 4, str(tmp_path), names=["Beam"], backend="native")["Beam"][0]
+    runs = {}
+    for tag, d in (("py", os.path.join(str(tmp_path), ".pythonfmu")), ("native", os.path.dirname(nat_path))):
+        u = open_unit(d, "Beam", instance=f"beam100_{tag}")
+        try:
+            runs[tag] = run_random(u, 2000, np.random.default_rng(11), step_sizes=STEP_SIZES,
+                                   record=u.names("output"))[0]
+        finally:
+            u.close()
+    ref, nat = runs["py"], runs["native"]
+    for var in ref:
+        err = float(np.abs(ref[var] - nat[var]).max()) / max(1.0, float(np.abs(ref[var]).max()))
+        assert err <= 1e-12, f"Beam (N = 100).{var}: relative difference {err:.2e}"
+    H, E_in, E_diss = nat["H"], nat["E_in"], nat["E_diss"]
+    scale = max(np.abs(H).max(), np.abs(E_in).max(), np.abs(E_diss).max())
+    assert np.abs((H - H[0]) - (E_in - E_diss)).max() <= 1e-12 * scale
+    assert np.abs(H).max() > 0.1
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_native_fmpy_validate_and_fmutool_check(native_dir, name):
     path = f"{native_dir}/{name}.fmu"
