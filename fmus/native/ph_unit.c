@@ -316,7 +316,7 @@ static int band_lu(const phBand *b, double *a, double *dinv) {
 
 /* The right-hand side of row i of the forward sweep: b[i], or for the step (m0 != NULL)
  * m0[i] s0[i] + hh r[i], with a copy of s0[i] kept in bk[i] and of the right-hand side in rh[i] (if rh). */
-#define TW_RHS(i) (m0 ? tw_rhs(m0, s0, r, hh, bk, rh, i) : b[i])
+#define TW_RHS(i) (fused ? tw_rhs(m0, s0, r, hh, bk, rh, i) : b[i])
 
 static double tw_rhs(const double *m0, const double *s0, const double *r, double hh, double *bk, double *rh, int i) {
     const double v = m0[i] * s0[i] + hh * r[i];
@@ -329,7 +329,7 @@ static double tw_rhs(const double *m0, const double *s0, const double *r, double
  * in registers (older terms first, the newest one last: one multiply-add per row on the critical path) */
 static inline void tw_forward_k(const phBand *bd, const double *a, const double *b, const double *m0,
                                 const double *s0, const double *r, double hh, double *bk, double *rh, double *y,
-                                const int K) {
+                                const int K, const int fused) {
     const int n = bd->n, W = 2 * K + 1, p = bd->p, w = bd->w, nb = n - p - w;
     int i, j, c;
     double t1 = 0.0, t2 = 0.0, t3 = 0.0, t4 = 0.0;   /* y[i-1] .. y[i-4] of the top recurrence */
@@ -371,7 +371,7 @@ static inline void tw_forward_k(const phBand *bd, const double *a, const double 
  * midpoint is sm = x, or sm = base + x (refinement: base += x); the new state s1 = 2 sm - s0 overwrites s0
  * and its energy sum_i s1[i] (pd[i] s1[i]) is returned (one partial sum per recurrence). */
 #define TW_NEW_STATE(i, t, acc)                                              \
-    if (s0) {                                                                \
+    if (fused) {                                                             \
         const double v = base ? base[i] + (t) : (t), s1 = 2.0 * v - s0[i];   \
         if (base) base[i] = v;                                               \
         s0[i] = s1;                                                          \
@@ -379,7 +379,7 @@ static inline void tw_forward_k(const phBand *bd, const double *a, const double 
     }
 
 static inline double tw_backward_k(const phBand *bd, const double *a, const double *dinv, double *x, double *base,
-                                   double *s0, const double *pd, const int K) {
+                                   double *s0, const double *pd, const int K, const int fused) {
     const int n = bd->n, W = 2 * K + 1, p = bd->p, w = bd->w, nb = n - p - w;
     int i, j, c;
     double t1, t2, t3, t4, u1, u2, u3, u4, ht = 0.0, hb = 0.0, hi = 0.0;
@@ -429,24 +429,34 @@ static inline double tw_backward_k(const phBand *bd, const double *a, const doub
 }
 #undef TW_NEW_STATE
 
-/* the sweeps compiled for each half-width K <= 4 (K a constant in each) */
+/* the sweeps compiled for each half-width K <= 4 and for the plain or the fused use (constants in each) */
 static void tw_forward(const phBand *bd, const double *a, const double *b, const double *m0, const double *s0,
                        const double *r, double hh, double *bk, double *rh, double *y) {
-    switch (bd->K) {
-    case 1: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 1); break;
-    case 2: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 2); break;
-    case 3: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 3); break;
-    default: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 4); break;
+    const int f = m0 != NULL;
+    switch (bd->K + 4 * f) {
+    case 1: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 1, 0); break;
+    case 2: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 2, 0); break;
+    case 3: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 3, 0); break;
+    case 4: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 4, 0); break;
+    case 5: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 1, 1); break;
+    case 6: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 2, 1); break;
+    case 7: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 3, 1); break;
+    default: tw_forward_k(bd, a, b, m0, s0, r, hh, bk, rh, y, 4, 1); break;
     }
 }
 
 static double tw_backward(const phBand *bd, const double *a, const double *dinv, double *x, double *base,
                           double *s0, const double *pd) {
-    switch (bd->K) {
-    case 1: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 1);
-    case 2: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 2);
-    case 3: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 3);
-    default: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 4);
+    const int f = s0 != NULL;
+    switch (bd->K + 4 * f) {
+    case 1: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 1, 0);
+    case 2: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 2, 0);
+    case 3: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 3, 0);
+    case 4: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 4, 0);
+    case 5: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 1, 1);
+    case 6: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 2, 1);
+    case 7: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 3, 1);
+    default: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 4, 1);
     }
 }
 
