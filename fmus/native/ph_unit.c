@@ -161,9 +161,19 @@ static int allowed(phInstance *inst, const char *f, int mask) {
     }
 
 /* ----------------------------------------------------------- linear algebra */
+/* y[row] += alpha val x[col] in storage order; a run of entries of one row is summed in a register
+ * (the same additions in the same order: no store-to-load round trip per entry) */
 static void coo_apply(const phCoo *A, const double *x, double *y, double alpha) {
-    int t;
-    for (t = 0; t < A->nnz; t++) y[A->row[t]] += alpha * (A->val[t] * x[A->col[t]]);
+    int t = 0;
+    while (t < A->nnz) {
+        const int r = A->row[t];
+        double acc = y[r];
+        do {
+            acc += alpha * (A->val[t] * x[A->col[t]]);
+            t++;
+        } while (t < A->nnz && A->row[t] == r);
+        y[r] = acc;
+    }
 }
 
 static double coo_quad(const phCoo *A, const double *x) {
@@ -334,29 +344,37 @@ static inline void tw_forward_k(const phBand *bd, const double *a, const double 
     int i, j, c;
     double t1 = 0.0, t2 = 0.0, t3 = 0.0, t4 = 0.0;   /* y[i-1] .. y[i-4] of the top recurrence */
     double u1 = 0.0, u2 = 0.0, u3 = 0.0, u4 = 0.0;   /* y[i+1] .. y[i+4] of the bottom one */
-    for (j = 0; j < p || j < nb; j++) {
-        if (j < p) {
-            const double *ai = a + j * W + K;         /* ai[-q] = L(j, j - q), zero outside the matrix */
-            double t = TW_RHS(j);
-            if (K >= 4) t -= ai[-4] * t4;
-            if (K >= 3) t -= ai[-3] * t3;
-            if (K >= 2) t -= ai[-2] * t2;
-            t -= ai[-1] * t1;
-            y[j] = t;
-            t4 = t3; t3 = t2; t2 = t1; t1 = t;
-        }
-        if (j < nb) {
-            const int ib = n - 1 - j;
-            const double *ai = a + ib * W + K;        /* ai[q] = L(ib, ib + q) */
-            double t = TW_RHS(ib);
-            if (K >= 4) t -= ai[4] * u4;
-            if (K >= 3) t -= ai[3] * u3;
-            if (K >= 2) t -= ai[2] * u2;
-            t -= ai[1] * u1;
-            y[ib] = t;
-            u4 = u3; u3 = u2; u2 = u1; u1 = t;
-        }
+#define TW_TOP(j)                                                                  \
+    {                                                                              \
+        const double *ai = a + (j) * W + K;   /* ai[-q] = L(j, j - q), zero outside the matrix */ \
+        double t = TW_RHS(j);                                                      \
+        if (K >= 4) t -= ai[-4] * t4;                                              \
+        if (K >= 3) t -= ai[-3] * t3;                                              \
+        if (K >= 2) t -= ai[-2] * t2;                                              \
+        t -= ai[-1] * t1;                                                          \
+        y[j] = t;                                                                  \
+        t4 = t3; t3 = t2; t2 = t1; t1 = t;                                         \
     }
+#define TW_BOTTOM(j)                                                               \
+    {                                                                              \
+        const int ib = n - 1 - (j);                                                \
+        const double *ai = a + ib * W + K;    /* ai[q] = L(ib, ib + q) */          \
+        double t = TW_RHS(ib);                                                     \
+        if (K >= 4) t -= ai[4] * u4;                                               \
+        if (K >= 3) t -= ai[3] * u3;                                               \
+        if (K >= 2) t -= ai[2] * u2;                                               \
+        t -= ai[1] * u1;                                                           \
+        y[ib] = t;                                                                 \
+        u4 = u3; u3 = u2; u2 = u1; u1 = t;                                         \
+    }
+    for (j = 0; j < p && j < nb; j++) {   /* the two recurrences side by side */
+        TW_TOP(j)
+        TW_BOTTOM(j)
+    }
+    for (; j < p; j++) TW_TOP(j)
+    for (; j < nb; j++) TW_BOTTOM(j)
+#undef TW_TOP
+#undef TW_BOTTOM
     for (i = p; i < p + w; i++) {   /* interface: every neighbour in the top, the bottom or before it */
         const double *ai = a + i * W + K - i;
         double t = TW_RHS(i);
@@ -399,32 +417,40 @@ static inline double tw_backward_k(const phBand *bd, const double *a, const doub
     u2 = w > 1 ? x[p + w - 2] : 0.0;
     u3 = w > 2 ? x[p + w - 3] : 0.0;
     u4 = w > 3 ? x[p + w - 4] : 0.0;
-    for (j = 0; j < p || j < nb; j++) {
-        if (j < p) {
-            const int it = p - 1 - j;
-            const double *ai = a + it * W + K;        /* ai[q] = U1(it, it + q) */
-            double t = x[it] * dinv[it];
-            if (K >= 4) t -= ai[4] * t4;
-            if (K >= 3) t -= ai[3] * t3;
-            if (K >= 2) t -= ai[2] * t2;
-            t -= ai[1] * t1;
-            x[it] = t;
-            t4 = t3; t3 = t2; t2 = t1; t1 = t;
-            TW_NEW_STATE(it, t, ht)
-        }
-        if (j < nb) {
-            const int ib = p + w + j;
-            const double *ai = a + ib * W + K;        /* ai[-q] = U1(ib, ib - q) */
-            double t = x[ib] * dinv[ib];
-            if (K >= 4) t -= ai[-4] * u4;
-            if (K >= 3) t -= ai[-3] * u3;
-            if (K >= 2) t -= ai[-2] * u2;
-            t -= ai[-1] * u1;
-            x[ib] = t;
-            u4 = u3; u3 = u2; u2 = u1; u1 = t;
-            TW_NEW_STATE(ib, t, hb)
-        }
+#define TW_TOP(j)                                                                  \
+    {                                                                              \
+        const int it = p - 1 - (j);                                                \
+        const double *ai = a + it * W + K;    /* ai[q] = U1(it, it + q) */         \
+        double t = x[it] * dinv[it];                                               \
+        if (K >= 4) t -= ai[4] * t4;                                               \
+        if (K >= 3) t -= ai[3] * t3;                                               \
+        if (K >= 2) t -= ai[2] * t2;                                               \
+        t -= ai[1] * t1;                                                           \
+        x[it] = t;                                                                 \
+        t4 = t3; t3 = t2; t2 = t1; t1 = t;                                         \
+        TW_NEW_STATE(it, t, ht)                                                    \
     }
+#define TW_BOTTOM(j)                                                               \
+    {                                                                              \
+        const int ib = p + w + (j);                                                \
+        const double *ai = a + ib * W + K;    /* ai[-q] = U1(ib, ib - q) */        \
+        double t = x[ib] * dinv[ib];                                               \
+        if (K >= 4) t -= ai[-4] * u4;                                              \
+        if (K >= 3) t -= ai[-3] * u3;                                              \
+        if (K >= 2) t -= ai[-2] * u2;                                              \
+        t -= ai[-1] * u1;                                                          \
+        x[ib] = t;                                                                 \
+        u4 = u3; u3 = u2; u2 = u1; u1 = t;                                         \
+        TW_NEW_STATE(ib, t, hb)                                                    \
+    }
+    for (j = 0; j < p && j < nb; j++) {   /* the two recurrences side by side */
+        TW_TOP(j)
+        TW_BOTTOM(j)
+    }
+    for (; j < p; j++) TW_TOP(j)
+    for (; j < nb; j++) TW_BOTTOM(j)
+#undef TW_TOP
+#undef TW_BOTTOM
     return (ht + hb) + hi;
 }
 #undef TW_NEW_STATE
