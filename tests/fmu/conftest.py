@@ -24,3 +24,16 @@ def native_dir(tmp_path_factory):
 def reference_dir(native_dir):
     """The pythonfmu FMUs of the same build (the reference of every comparison)."""
     return os.path.join(native_dir, ".pythonfmu")
+
+
+@pytest.fixture(scope="session")
+def beam100_dir(tmp_path_factory):
+    """Native Beam at N = 100 (400 unknowns: no refinement, the fused step); its pythonfmu FMU in .pythonfmu/."""
+    from orchestrator.build import build_fmus
+
+    cc = os.environ.get("CC", "cc")
+    if shutil.which(cc) is None:
+        pytest.skip(f"no C compiler ({cc}): the native backend needs one to build its FMUs")
+    out = tmp_path_factory.mktemp("native100")
+    build_fmus(PlantParameters(N=100), 4, str(out), names=["Beam"], backend="native")
+    return str(out)

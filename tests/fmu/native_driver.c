@@ -134,7 +134,14 @@ int main(int argc, char **argv) {
     {
         const double nan = strtod("nan", NULL), inf = strtod("inf", NULL);
         int before;
+        size_t size = 0;
+        fmi2Byte *b0, *b1;
+        fmi2FMUstate sb = NULL;
         fmi2GetReal(c, out, (size_t)nout, y);
+        EXPECT(fmi2GetFMUstate(c, &sb) == fmi2OK && fmi2SerializedFMUstateSize(c, sb, &size) == fmi2OK, "state");
+        b0 = (fmi2Byte *)malloc(size);
+        b1 = (fmi2Byte *)malloc(size);
+        EXPECT(fmi2SerializeFMUstate(c, sb, b0, size) == fmi2OK, "serialize before the refused calls");
         before = errors_logged;
         if (nin) EXPECT(fmi2SetReal(c, in, 1, &nan) == fmi2Error, "NaN input refused");
         if (nin) EXPECT(fmi2SetReal(c, in, 1, &inf) == fmi2Error, "infinite input refused");
@@ -149,12 +156,19 @@ int main(int argc, char **argv) {
             EXPECT(fmi2GetReal(c, &bad, 1, y2) == fmi2Error, "unknown value reference refused");
         }
         if (nin) {
+            double u0[256];
+            fmi2GetReal(c, in, (size_t)nin, u0);
             for (i = 0; i < nin; i++) u[i] = 1e300;
             EXPECT(fmi2SetReal(c, in, (size_t)nin, u) == fmi2OK, "huge inputs accepted");
             EXPECT(fmi2DoStep(c, t, 1e10, fmi2True) == fmi2Error, "overflowing step refused");
-            for (i = 0; i < nin; i++) u[i] = 0.0;
-            fmi2SetReal(c, in, (size_t)nin, u);
+            fmi2SetReal(c, in, (size_t)nin, u0);   /* the inputs as before: the whole state must be as before */
         }
+        EXPECT(fmi2GetFMUstate(c, &sb) == fmi2OK && fmi2SerializeFMUstate(c, sb, b1, size) == fmi2OK,
+               "serialize after the refused calls");
+        EXPECT(memcmp(b0, b1, size) == 0, "whole state bit-exact after the refused calls (overflow included)");
+        free(b0);
+        free(b1);
+        fmi2FreeFMUstate(c, &sb);
         EXPECT(errors_logged - before >= 7, "every refused call logged a reason");
         fmi2GetReal(c, out, (size_t)nout, y2);
         EXPECT(memcmp(y, y2, sizeof(double) * (size_t)nout) == 0, "state untouched by refused calls");

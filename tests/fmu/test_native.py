@@ -61,15 +61,11 @@ def test_native_energy_balance_from_outputs(pairs, name):
     assert np.all(np.diff(E_diss) >= 0)
 
 
-def test_native_beam_without_refinement_equals_pythonfmu(tmp_path):
+def test_native_beam_without_refinement_equals_pythonfmu(beam100_dir):
     """N = 100 (400 unknowns): the runtime's fused path without refinement (the Python stepper refines only
     dense systems) and the twisted band factorisation over long recurrences, against the pythonfmu Beam."""
-    from fmus.parameters import PlantParameters
-    from orchestrator.build import build_fmus
-
-    nat_path = build_fmus(PlantParameters(N=100), 4, str(tmp_path), names=["Beam"], backend="native")["Beam"][0]
     runs = {}
-    for tag, d in (("py", os.path.join(str(tmp_path), ".pythonfmu")), ("native", os.path.dirname(nat_path))):
+    for tag, d in (("py", os.path.join(beam100_dir, ".pythonfmu")), ("native", beam100_dir)):
         u = open_unit(d, "Beam", instance=f"beam100_{tag}")
         try:
             runs[tag] = run_random(u, 2000, np.random.default_rng(11), step_sizes=STEP_SIZES,
