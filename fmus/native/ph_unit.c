@@ -112,6 +112,7 @@ typedef struct {
     unsigned long clock;
     const double *m0diag, *pdiag;  /* M0 and P when diagonal (e form), else NULL */
     int bandK, bandp, bandw;       /* layout of the band factorisation (see phBand) */
+    double *m1band;                /* M1 as a band of half-width bandK (refinement residual), or NULL */
 } phInstance;
 
 /* state block views */
@@ -375,11 +376,11 @@ static inline void tw_forward_k(const phBand *bd, const double *a, const double 
     for (; j < nb; j++) TW_BOTTOM(j)
 #undef TW_TOP
 #undef TW_BOTTOM
-    for (i = p; i < p + w; i++) {   /* interface: every neighbour in the top, the bottom or before it */
+    for (i = p; i < p + w; i++) {   /* interface: every neighbour in the bottom, the top or before it */
         const double *ai = a + i * W + K - i;
         double t = TW_RHS(i);
-        for (c = i - K; c < i; c++) t -= ai[c] * y[c];
-        for (c = p + w; c <= i + K && c < n; c++) t -= ai[c] * y[c];
+        for (c = i + K < n - 1 ? i + K : n - 1; c >= p + w; c--) t -= ai[c] * y[c];
+        for (c = i - K; c < i; c++) t -= ai[c] * y[c];   /* the newest unknown last */
         y[i] = t;
     }
 }
@@ -775,6 +776,25 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
         inst->bandK = bd.K;
         inst->bandp = bd.p;
         inst->bandw = bd.w;
+        if (d->refine > 0 && bd.K <= 4) {   /* M1 as a band for the refinement residual */
+            const int W = 2 * bd.K + 1;
+            int q;
+            inst->m1band = (double *)calloc((size_t)d->n * (size_t)W, sizeof(double));
+            if (inst->m1band == NULL) {
+                logMessage(&tmp, fmi2Error, "fmi2Instantiate: out of memory.");
+                fmi2FreeInstance(inst);
+                return NULL;
+            }
+            for (q = 0; q < d->M1.nnz; q++) {
+                const int r = d->M1.row[q], col = d->M1.col[q];
+                if (col - r > bd.K || r - col > bd.K) {   /* not banded: the generic step (factor() reports it) */
+                    free(inst->m1band);
+                    inst->m1band = NULL;
+                    break;
+                }
+                inst->m1band[r * W + (col - r + bd.K)] += d->M1.val[q];
+            }
+        }
     }
     reset_state(inst);
     return inst;
@@ -785,6 +805,7 @@ void fmi2FreeInstance(fmi2Component c) {
     int i;
     if (inst == NULL) return;
     for (i = 0; i < PH_CACHE; i++) factor_release(&inst->cache[i]);
+    free(inst->m1band);
     free(inst->work);
     free(inst->st);
     free(inst->name);
@@ -1193,6 +1214,34 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
     return fmi2Error;
 }
 
+/* r = rh - (M0 sm + h M1 sm) with M0 diagonal and M1 a band of half-width K (the refinement residual);
+ * the products of a row in the order of its columns, as coo_apply would sum them */
+static inline void residual_k(const double *m1, const double *m0, int n, double h, const double *rh, const double *sm,
+                              double *r, const int K) {
+    const int W = 2 * K + 1;
+    int i, q;
+    for (i = 0; i < n; i++) {
+        const double *ai = m1 + i * W + K - i;   /* ai[j] = M1(i, j) */
+        double t = 0.0;
+        if (i >= K && i + K < n) {
+            for (q = i - K; q <= i + K; q++) t += ai[q] * sm[q];
+        } else {
+            for (q = i - K > 0 ? i - K : 0; q <= (i + K < n - 1 ? i + K : n - 1); q++) t += ai[q] * sm[q];
+        }
+        r[i] = rh[i] - (m0[i] * sm[i] + h * t);
+    }
+}
+
+static void residual(const phInstance *inst, double h, const double *rh, const double *sm, double *r) {
+    const int n = inst->d->n;
+    switch (inst->bandK) {
+    case 1: residual_k(inst->m1band, inst->m0diag, n, h, rh, sm, r, 1); break;
+    case 2: residual_k(inst->m1band, inst->m0diag, n, h, rh, sm, r, 2); break;
+    case 3: residual_k(inst->m1band, inst->m0diag, n, h, rh, sm, r, 3); break;
+    default: residual_k(inst->m1band, inst->m0diag, n, h, rh, sm, r, 4); break;
+    }
+}
+
 /* The step on the band path (M0 and P diagonal, no refinement), in as few passes over the unknowns as
  * possible: the right-hand side M0 s0 + (h/2) B u is formed inside the forward sweep (B u is kept in a
  * buffer that is zero outside the rows of B), and without a constraint the new state s1 = 2 sm - s0
@@ -1224,9 +1273,7 @@ static fmi2Status band_step(phInstance *inst, const phFactor *f, double t, doubl
         (void)tw_backward(&bd, f->lu, f->dinv, sm, NULL, NULL, NULL);
         H = 0.0;
         for (it = 0; it < d->refine; it++) {
-            memset(r, 0, sizeof(double) * (size_t)n);
-            coo_apply(&d->M1, sm, r, 1.0);
-            for (i = 0; i < n; i++) r[i] = rh[i] - (inst->m0diag[i] * sm[i] + h * r[i]);
+            residual(inst, h, rh, sm, r);
             tw_forward(&bd, f->lu, r, NULL, NULL, NULL, 0.0, NULL, NULL, r);
             if (it + 1 < d->refine) {
                 (void)tw_backward(&bd, f->lu, f->dinv, r, NULL, NULL, NULL);
@@ -1305,7 +1352,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     }
     f = factor(inst, h);
     if (f == NULL) return fmi2Error;
-    if (!d->pivot && inst->m0diag && inst->pdiag && inst->bandK <= 4)
+    if (!d->pivot && inst->m0diag && inst->pdiag && inst->bandK <= 4 && (d->refine == 0 || inst->m1band))
         return band_step(inst, f, t, h);
     rhs = inst->work;
     s1 = rhs + n;
