@@ -90,7 +90,6 @@ typedef struct {
     double h;
     unsigned long stamp;           /* 0: unused */
     double *lu;                    /* band n x (2 K + 1) (twisted, see band_lu) or dense n x n, row-major */
-    double *dinv;                  /* 1 / U(i, i) of the band LU; the band then holds L and U1 = D^-1 U */
     double *Mb;                    /* M0 + h M1 in band storage (kl, ku; dense: n - 1, n - 1) */
     int *ipiv;                     /* dense pivots */
     double *Z;                     /* M^-1 G, n x k (column j at Z + j n) */
@@ -203,7 +202,6 @@ static double energy_of(const phUnitData *d, const double *pdiag, const double *
 
 static void factor_release(phFactor *f) {
     free(f->lu);
-    free(f->dinv);
     free(f->Mb);
     free(f->ipiv);
     free(f->Z);
@@ -259,7 +257,11 @@ static void dense_solve(const double *a, const int *piv, int n, double *b) {
  * Each triangular sweep is then two independent recurrences (top and bottom) run side by side plus
  * w interface rows: half the latency of one sweep over n rows, and no extra operation.  Entries
  * eliminated before their row's pivot hold the multipliers (L, unit diagonal); the others hold
- * U1 = D^-1 U with the reciprocal pivots D^-1 apart.  p = n, w = 0 is the plain LU. */
+ * U1 = D^-1 U, each entry divided by the pivot of its row, with the pivots D on the diagonal.  The backward
+ * sweep divides y[i] by its pivot before the recurrence needs it (off the critical path): a product with a
+ * rounded reciprocal would give all entries of a row the same relative error, a fixed perturbation of M
+ * whose symmetric part shows as a drift of the energy balance (measured: about 2x the drift at N = 1000).
+ * p = n, w = 0 is the plain LU. */
 typedef struct {
     int n, K, p, w;
 } phBand;
@@ -293,7 +295,7 @@ static phBand tw_layout(int n, int K) {
 }
 
 /* 0 on success, -1 on a zero or non-finite pivot */
-static int band_lu(const phBand *b, double *a, double *dinv) {
+static int band_lu(const phBand *b, double *a) {
     const int n = b->n, K = b->K, W = 2 * K + 1;
     int s, r, c;
     for (s = 0; s < n; s++) {
@@ -315,12 +317,11 @@ static int band_lu(const phBand *b, double *a, double *dinv) {
                 }
         }
     }
-    for (r = 0; r < n; r++) {   /* U = D U1 with a unit upper factor U1 */
+    for (r = 0; r < n; r++) {   /* U = D U1 with a unit upper factor U1, D the diagonal of the band */
         double *ar = a + r * W + K - r;
         const int lo = r - K > 0 ? r - K : 0, hi = r + K < n - 1 ? r + K : n - 1, s0 = tw_rank(b, r);
-        dinv[r] = 1.0 / ar[r];
         for (c = lo; c <= hi; c++)
-            if (c != r && tw_rank(b, c) > s0) ar[c] *= dinv[r];
+            if (c != r && tw_rank(b, c) > s0) ar[c] /= ar[r];
     }
     return 0;
 }
@@ -386,7 +387,7 @@ static inline void tw_forward_k(const phBand *bd, const double *a, const double 
 }
 #undef TW_RHS
 
-/* The backward sweep U1 x = D^-1 y in place (y = x).  For the step (s0 != NULL, no constraint): the
+/* The backward sweep U1 x = D^-1 y in place (y = x; D the diagonal of the band).  For the step (s0 != NULL, no constraint): the
  * midpoint is sm = x, or sm = base + x (refinement: base += x); the new state s1 = 2 sm - s0 overwrites s0
  * and its energy sum_i s1[i] (pd[i] s1[i]) is returned (one partial sum per recurrence). */
 #define TW_NEW_STATE(i, t, acc)                                              \
@@ -397,14 +398,14 @@ static inline void tw_forward_k(const phBand *bd, const double *a, const double 
         acc += s1 * (pd[i] * s1);                                            \
     }
 
-static inline double tw_backward_k(const phBand *bd, const double *a, const double *dinv, double *x, double *base,
+static inline double tw_backward_k(const phBand *bd, const double *a, double *x, double *base,
                                    double *s0, const double *pd, const int K, const int fused) {
     const int n = bd->n, W = 2 * K + 1, p = bd->p, w = bd->w, nb = n - p - w;
     int i, j, c;
     double t1, t2, t3, t4, u1, u2, u3, u4, ht = 0.0, hb = 0.0, hi = 0.0;
     for (i = p + w - 1; i >= p; i--) {   /* interface first: its later rows only */
         const double *ai = a + i * W + K - i;
-        double t = x[i] * dinv[i];
+        double t = x[i] / ai[i];
         for (c = p + w - 1; c > i; c--) t -= ai[c] * x[c];
         x[i] = t;
         TW_NEW_STATE(i, t, hi)
@@ -422,7 +423,7 @@ static inline double tw_backward_k(const phBand *bd, const double *a, const doub
     {                                                                              \
         const int it = p - 1 - (j);                                                \
         const double *ai = a + it * W + K;    /* ai[q] = U1(it, it + q) */         \
-        double t = x[it] * dinv[it];                                               \
+        double t = x[it] / ai[0];                                                  \
         if (K >= 4) t -= ai[4] * t4;                                               \
         if (K >= 3) t -= ai[3] * t3;                                               \
         if (K >= 2) t -= ai[2] * t2;                                               \
@@ -435,7 +436,7 @@ static inline double tw_backward_k(const phBand *bd, const double *a, const doub
     {                                                                              \
         const int ib = p + w + (j);                                                \
         const double *ai = a + ib * W + K;    /* ai[-q] = U1(ib, ib - q) */        \
-        double t = x[ib] * dinv[ib];                                               \
+        double t = x[ib] / ai[0];                                                  \
         if (K >= 4) t -= ai[-4] * u4;                                              \
         if (K >= 3) t -= ai[-3] * u3;                                              \
         if (K >= 2) t -= ai[-2] * u2;                                              \
@@ -472,23 +473,23 @@ static void tw_forward(const phBand *bd, const double *a, const double *b, const
     }
 }
 
-static double tw_backward(const phBand *bd, const double *a, const double *dinv, double *x, double *base,
+static double tw_backward(const phBand *bd, const double *a, double *x, double *base,
                           double *s0, const double *pd) {
     const int f = s0 != NULL;
     switch (bd->K + 4 * f) {
-    case 1: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 1, 0);
-    case 2: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 2, 0);
-    case 3: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 3, 0);
-    case 4: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 4, 0);
-    case 5: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 1, 1);
-    case 6: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 2, 1);
-    case 7: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 3, 1);
-    default: return tw_backward_k(bd, a, dinv, x, base, s0, pd, 4, 1);
+    case 1: return tw_backward_k(bd, a, x, base, s0, pd, 1, 0);
+    case 2: return tw_backward_k(bd, a, x, base, s0, pd, 2, 0);
+    case 3: return tw_backward_k(bd, a, x, base, s0, pd, 3, 0);
+    case 4: return tw_backward_k(bd, a, x, base, s0, pd, 4, 0);
+    case 5: return tw_backward_k(bd, a, x, base, s0, pd, 1, 1);
+    case 6: return tw_backward_k(bd, a, x, base, s0, pd, 2, 1);
+    case 7: return tw_backward_k(bd, a, x, base, s0, pd, 3, 1);
+    default: return tw_backward_k(bd, a, x, base, s0, pd, 4, 1);
     }
 }
 
 /* generic sweeps (K > 4: plain LU order) */
-static void band_solve_wide(const phBand *bd, const double *a, const double *dinv, double *b) {
+static void band_solve_wide(const phBand *bd, const double *a, double *b) {
     const int n = bd->n, K = bd->K, W = 2 * K + 1;
     int i, j;
     for (i = 0; i < n; i++) {
@@ -501,19 +502,19 @@ static void band_solve_wide(const phBand *bd, const double *a, const double *din
     for (i = n - 1; i >= 0; i--) {   /* the newest unknown last: one multiply-add on the critical path */
         const double *ai = a + i * W + K - i;
         const int j1 = i + K < n - 1 ? i + K : n - 1;
-        double t = b[i] * dinv[i];
+        double t = b[i] / ai[i];
         for (j = j1; j > i; j--) t -= ai[j] * b[j];
         b[i] = t;
     }
 }
 
-static void band_solve(const phBand *bd, const double *a, const double *dinv, double *b) {
+static void band_solve(const phBand *bd, const double *a, double *b) {
     if (bd->K > 4) {
-        band_solve_wide(bd, a, dinv, b);
+        band_solve_wide(bd, a, b);
         return;
     }
     tw_forward(bd, a, b, NULL, NULL, NULL, 0.0, NULL, NULL, b);
-    (void)tw_backward(bd, a, dinv, b, NULL, NULL, NULL);
+    (void)tw_backward(bd, a, b, NULL, NULL, NULL);
 }
 
 /* y = A x for A in band storage (kl, ku) */
@@ -546,7 +547,7 @@ static phBand band_of(const phInstance *inst) {
 static void m_solve(const phInstance *inst, const phFactor *f, double *b) {
     const phBand bd = band_of(inst);
     if (inst->d->pivot) dense_solve(f->lu, f->ipiv, inst->d->n, b);
-    else band_solve(&bd, f->lu, f->dinv, b);
+    else band_solve(&bd, f->lu, b);
 }
 
 /* band widths of the stored M(h), N(h) */
@@ -569,13 +570,12 @@ static phFactor *factor(phInstance *inst, double h) {
         if (f == NULL || inst->cache[i].stamp < f->stamp) f = &inst->cache[i];
     factor_release(f);
     f->lu = (double *)calloc((size_t)n * (size_t)w, sizeof(double));
-    f->dinv = (double *)calloc((size_t)n, sizeof(double));
     f->Mb = (double *)calloc((size_t)n * (size_t)(band_kl(d) + band_ku(d) + 1), sizeof(double));
     f->ipiv = (int *)calloc((size_t)n, sizeof(int));
     f->Z = (double *)calloc((size_t)n * (size_t)(k > 0 ? k : 1), sizeof(double));
     f->S = (double *)calloc((size_t)(k > 0 ? k * k : 1), sizeof(double));
     f->spiv = (int *)calloc((size_t)(k > 0 ? k : 1), sizeof(int));
-    if (!f->lu || !f->dinv || !f->Mb || !f->ipiv || !f->Z || !f->S || !f->spiv) {
+    if (!f->lu || !f->Mb || !f->ipiv || !f->Z || !f->S || !f->spiv) {
         factor_release(f);
         logMessage(inst, fmi2Error, "fmi2DoStep: out of memory for the step matrix (%d unknowns).", n);
         return NULL;
@@ -604,7 +604,7 @@ static phFactor *factor(phInstance *inst, double h) {
                 else f->lu[r * w + (col - r + inst->bandK)] = v;
             }
     }
-    if ((d->pivot ? dense_lu(f->lu, f->ipiv, n) : band_lu(&bd, f->lu, f->dinv)) != 0) {
+    if ((d->pivot ? dense_lu(f->lu, f->ipiv, n) : band_lu(&bd, f->lu)) != 0) {
         factor_release(f);
         logMessage(inst, fmi2Error, "fmi2DoStep: the step matrix for h = %.17g is singular or not finite.", h);
         return NULL;
@@ -1267,24 +1267,24 @@ static fmi2Status band_step(phInstance *inst, const phFactor *f, double t, doubl
     tw_forward(&bd, f->lu, NULL, inst->m0diag, s0, bu, 0.5 * h, bk, d->refine ? rh : NULL, sm);
     for (q = 0; q < d->B.nnz; q++) bu[d->B.row[q]] = 0.0;
     if (k == 0 && d->refine == 0) {
-        H = 0.5 * tw_backward(&bd, f->lu, f->dinv, sm, NULL, s0, inst->pdiag);
+        H = 0.5 * tw_backward(&bd, f->lu, sm, NULL, s0, inst->pdiag);
     } else if (k == 0) {   /* refinement: the residual from M0 (diagonal) and M1, the last sweep fused */
         int it;
-        (void)tw_backward(&bd, f->lu, f->dinv, sm, NULL, NULL, NULL);
+        (void)tw_backward(&bd, f->lu, sm, NULL, NULL, NULL);
         H = 0.0;
         for (it = 0; it < d->refine; it++) {
             residual(inst, h, rh, sm, r);
             tw_forward(&bd, f->lu, r, NULL, NULL, NULL, 0.0, NULL, NULL, r);
             if (it + 1 < d->refine) {
-                (void)tw_backward(&bd, f->lu, f->dinv, r, NULL, NULL, NULL);
+                (void)tw_backward(&bd, f->lu, r, NULL, NULL, NULL);
                 for (i = 0; i < n; i++) sm[i] += r[i];
             } else {
-                H = 0.5 * tw_backward(&bd, f->lu, f->dinv, r, sm, s0, inst->pdiag);
+                H = 0.5 * tw_backward(&bd, f->lu, r, sm, s0, inst->pdiag);
             }
         }
     } else {   /* the constraint correction and its refinement need the whole of M^-1 rhs first */
         double h4[4] = {0.0, 0.0, 0.0, 0.0};
-        (void)tw_backward(&bd, f->lu, f->dinv, sm, NULL, NULL, NULL);
+        (void)tw_backward(&bd, f->lu, sm, NULL, NULL, NULL);
         kkt_correct(d, f, c2, sm, hl, tmp);
         refine_midpoint(inst, f, rh, c2, sm, hl, r, dhl, tmp);
         for (i = 0; i < n; i++) {
