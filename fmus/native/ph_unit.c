@@ -1242,12 +1242,13 @@ static void residual(const phInstance *inst, double h, const double *rh, const d
     }
 }
 
-/* The step on the band path (M0 and P diagonal, no refinement), in as few passes over the unknowns as
- * possible: the right-hand side M0 s0 + (h/2) B u is formed inside the forward sweep (B u is kept in a
- * buffer that is zero outside the rows of B), and without a constraint the new state s1 = 2 sm - s0
- * and its energy H = 1/2 s1^T P s1 are formed inside the backward sweep.  s0 is overwritten there, so a
- * copy of it is kept (written during the forward sweep) for a refused step.  A state entry that is not
- * finite makes its term s1[i] (P[i] s1[i]) and so H non-finite, so checking H checks s1. */
+/* The step on the band path (M0 and P diagonal), in as few passes over the unknowns as possible: the
+ * right-hand side M0 s0 + (h/2) B u is formed inside the forward sweep (B u is kept in a buffer that is
+ * zero outside the rows of B), and without a constraint the new state s1 = 2 sm - s0 and its energy
+ * H = 1/2 s1^T P s1 are formed inside the (last) backward sweep; with refinement the residual comes from
+ * M0 and the band of M1, with a constraint the correction and H follow in one pass.  s0 is overwritten,
+ * so a copy of it is kept (written during the forward sweep) for a refused step.  A state entry that is
+ * not finite makes its term s1[i] (P[i] s1[i]) and so H non-finite, so checking H checks s1. */
 static fmi2Status band_step(phInstance *inst, const phFactor *f, double t, double h) {
     const phUnitData *d = inst->d;
     phState *st = inst->st;
