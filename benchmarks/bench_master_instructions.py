@@ -1,0 +1,145 @@
+"""Benchmark: instructions per macro step of the master over native units (deterministic, load-independent).
+
+Timings on a shared machine move by tens of percent from one run to the next; the
+number of instructions a macro step executes does not. This script runs the
+closed-loop scenario (and its constraint-free twin, the system of the exported SSP)
+under valgrind's callgrind for two lengths and prints
+
+    (instructions of a run of --long steps - those of --short steps) / (--long - --short)
+
+per algorithm, so start-up (imports, extraction, instantiation) cancels. With
+``--parts`` it also splits the jacobi step of the full system by switching the
+observers on one at a time (the algorithm alone, + the step buffer, + the recorder,
++ the energy monitor with its watchdog). With ``--rev REV`` the same is measured
+for the sources of a git revision (a temporary worktree), on the same FMUs, for an
+A/B comparison in one run.
+
+Run: python benchmarks/bench_master_instructions.py [--rev HEAD~3] [--parts] [--short 500] [--long 3000]
+(needs valgrind; about a minute per figure).
+"""
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+#: One run of the scenario, its steps and observers chosen on the command line (argv: tree case steps).
+_RUN = r"""
+import os, sys, tempfile
+from orchestrator.system import load_scenario
+from orchestrator.ssp import to_clamped
+fmu_dir, case, steps = sys.argv[1], sys.argv[2], int(sys.argv[3])
+system, alg, part = case.split(":")
+spec = load_scenario(os.path.join(sys.argv[4], "scenarios", "closed_loop_step.toml"))
+spec = to_clamped(spec) if system == "clamped" else spec
+paths = {n: os.path.join(fmu_dir, u.fmu) for n, u in spec.units.items()}
+if part == "run":
+    from orchestrator.master import run_system
+    run_system(spec, tempfile.mkdtemp(), algorithm=alg, stop_time=steps * 0.01, step_size=0.01, progress=False,
+               paths=paths)
+    sys.exit(0)
+from orchestrator.algorithms import Coupling, make_algorithm
+from orchestrator.fmu import FmuUnit
+from orchestrator.lifecycle import CsvWriter, TimeGrid
+from orchestrator.master import _fixed_steps
+from orchestrator.observers import HISTORY_COLUMNS, EnergyMonitor, Recorder, StepBuffer, WatchdogSettings
+from orchestrator.system import Port
+units = {n: FmuUnit(paths[n], n) for n in spec.units}
+for n, u in spec.units.items():
+    units[n].initialize(0.0, u.parameters)
+record = [Port("object", "q_2")] + list(spec.record)
+coupling = Coupling(spec, units, watch=record + EnergyMonitor.watched(units), rows=501)
+a = make_algorithm(alg, coupling)
+a.initialize(0.0)
+grid = TimeGrid(steps * 0.01, 0.01, 1e8)
+out = tempfile.mkdtemp()
+rec = Recorder(os.path.join(out, "results.csv"), coupling, record)
+hist = CsvWriter(os.path.join(out, "energy_history.csv"), HISTORY_COLUMNS)
+mon = EnergyMonitor(coupling, units, history=hist, watchdog=WatchdogSettings("stop"))
+obs = {"algorithm": None, "buffer": [], "recorder": [rec], "monitor": [rec, mon]}[part]
+buf = StepBuffer(coupling, obs, block=500) if obs is not None else None
+for k, (h, t1, U, Y0, Y1, last) in enumerate(_fixed_steps(a, grid)):
+    if buf is not None:
+        buf.step_complete(k, t1, h, U, Y0, Y1, last)
+if buf is not None:
+    buf.flush()
+rec.close()
+hist.close()
+for u in units.values():
+    u.close()
+"""
+
+
+def instructions(tree, fmu_dir, case, steps):
+    """Instructions callgrind counts for one run (the sources of ``tree`` first on the path)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        script = os.path.join(tmp, "run_case.py")
+        with open(script, "w") as f:
+            f.write(_RUN)
+        env = dict(os.environ, PYTHONPATH=tree)
+        r = subprocess.run(["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", sys.executable,
+                            script, fmu_dir, case, str(steps), tree], capture_output=True, text=True, env=env,
+                           cwd=tmp)
+    if r.returncode == 0:
+        for line in r.stderr.splitlines():
+            if "Collected :" in line:
+                return int(line.split()[-1].replace(",", ""))
+    raise RuntimeError(f"callgrind run failed ({case}, {steps} steps, exit {r.returncode}): {r.stderr[-800:]}")
+
+
+def per_step(tree, fmu_dir, case, short, long):
+    return (instructions(tree, fmu_dir, case, long) - instructions(tree, fmu_dir, case, short)) / (long - short)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rev", help="also measure the sources of this git revision (A/B), e.g. HEAD~3")
+    ap.add_argument("--parts", action="store_true", help="split the jacobi step of the full system by observer")
+    ap.add_argument("--short", type=int, default=500, help="steps of the short run (default 500)")
+    ap.add_argument("--long", type=int, default=3000, help="steps of the long run (default 3000)")
+    args = ap.parse_args(argv)
+    if shutil.which("valgrind") is None:
+        print("valgrind is needed (apt install valgrind)", file=sys.stderr)
+        return 2
+    if not 0 < args.short < args.long:
+        print("--short must be > 0 and < --long", file=sys.stderr)
+        return 2
+    from fmus.parameters import PlantParameters
+    from orchestrator.build import build_fmus
+
+    fmu_dir = os.path.join(ROOT, "build", "fmus-native")
+    build_fmus(PlantParameters(), 4, fmu_dir, backend="native")
+    trees = [("this tree", ROOT)]
+    worktree = None
+    if args.rev:
+        worktree = tempfile.mkdtemp(prefix="bench_rev_")
+        subprocess.run(["git", "-C", ROOT, "worktree", "add", "--detach", worktree, args.rev], check=True,
+                       capture_output=True)
+        trees.append((args.rev, worktree))
+    try:
+        cases = [f"{s}:{a}:run" for s in ("full", "clamped") for a in ("jacobi", "implicit")]
+        print(f"instructions per macro step (callgrind, ({args.long} - {args.short}) steps), native units, "
+              "closed-loop scenario (clamped: the constraint-free system of the SSP)")
+        print(f"   {'case':28s}" + "".join(f"{name:>14s}" for name, _ in trees))
+        for case in cases:
+            row = [per_step(tree, fmu_dir, case, args.short, args.long) for _, tree in trees]
+            extra = f"   ratio {row[0] / row[1]:.2f}" if len(row) == 2 else ""
+            print(f"   {case:28s}" + "".join(f"{v / 1e3:12.1f} k" for v in row) + extra)
+        if args.parts:
+            print("   full:jacobi split (this tree): cumulative, observers switched on one at a time")
+            prev = 0.0
+            for part in ("algorithm", "buffer", "recorder", "monitor"):
+                v = per_step(ROOT, fmu_dir, f"full:jacobi:{part}", args.short, args.long)
+                print(f"   + {part:26s}{v / 1e3:12.1f} k  (+{(v - prev) / 1e3:.1f} k)")
+                prev = v
+    finally:
+        if worktree:
+            subprocess.run(["git", "-C", ROOT, "worktree", "remove", "--force", worktree], capture_output=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
