@@ -217,6 +217,7 @@ def closed_loop(args):
         jc1 = ours(clamped, "jacobi", 100)
     finally:
         os.sched_setaffinity(0, allowed)
+    bare = _bare(clamped, paths, "jacobi", steps, h, args.repeat)
     ssp = export_ssp(clamped, paths, os.path.join(tmp, "closed_loop.ssp"))
     lc, lc_wall = _libcosim(ssp, steps, h, args.repeat, None)
     lc1, lc1_wall = _libcosim(ssp, steps, h, args.repeat, cpu0)
@@ -224,10 +225,43 @@ def closed_loop(args):
     print(f"   ours jacobi, recording every step     {jc[1][0] * 1e6:7.1f} us/step CPU (wall {jc[1][1] * 1e6:6.1f})")
     print(f"   ours jacobi, recording every 100th    {jc[100][0] * 1e6:7.1f} us/step CPU (wall {jc[100][1] * 1e6:6.1f}); "
           f"on one CPU {jc1[0] * 1e6:.1f} (wall {jc1[1] * 1e6:.1f})")
+    print(f"   ours jacobi, the algorithm alone      {bare[0] * 1e6:7.1f} us/step CPU (no observer, no recording; "
+          f"{bare[1] * 1e6:.1f} us inside the {bare[2]:.0f} FMI calls)")
     print(f"   libcosim fixed-step (no observer)     {lc * 1e6:7.1f} us/step CPU (wall {lc_wall * 1e6:6.1f}); "
           f"its worker threads on one CPU {lc1 * 1e6:.1f} (wall {lc1_wall * 1e6:.1f})")
     print(f"   ours / libcosim = {jc[1][0] / lc:.2f} (recording every step), {jc[100][0] / lc:.2f} (every 100th), "
           f"CPU time (target < 1); both on one CPU: {jc1[0] / lc1:.2f} (every 100th)")
+
+
+def _bare(spec, paths, algorithm, steps, h, repeat):
+    """(CPU s per step, wall s inside FMI calls per step, FMI calls per step) of the coupling algorithm alone:
+    its ``step`` in a loop, no observer (what libcosim's figure without observers compares with), best of repeat."""
+    from orchestrator.algorithms import Coupling, make_algorithm
+    from orchestrator.observers import EnergyMonitor
+
+    best_ = None
+    for _ in range(repeat):
+        units = {n: FmuUnit(paths[n], n) for n in spec.units}
+        try:
+            for n, u in spec.units.items():
+                units[n].initialize(0.0, u.parameters)
+            c = Coupling(spec, units, watch=list(spec.record) + EnergyMonitor.watched(units))
+            alg = make_algorithm(algorithm, c)
+            alg.initialize(0.0)
+            f0, n0 = sum(u.call_time for u in units.values()), sum(u.calls for u in units.values())
+            gc.collect()
+            c0 = time.process_time()
+            for k in range(steps):
+                alg.step(k * h, h)
+            cpu = (time.process_time() - c0) / steps
+            fmi = (sum(u.call_time for u in units.values()) - f0) / steps
+            calls = (sum(u.calls for u in units.values()) - n0) / steps
+        finally:
+            for u in units.values():
+                u.close()
+        if best_ is None or cpu < best_[0]:
+            best_ = (cpu, fmi, calls)
+    return best_
 
 
 _LIBCOSIM = """
