@@ -95,7 +95,6 @@ class Coupling:
         self.widx = {p: self.oidx[p] for p in self.watch}
         nu, ny = len(unknowns), len(outputs)
         self.unit_unknowns = {n: list(range(nu))[self.u_slice[n]] for n in names}
-        self.unit_outputs = {n: list(range(ny))[self.y_slice[n]] for n in names}
         self.read_io = {n: units[n].real_io([units[n].ref(p.var) for p in outputs[self.y_slice[n]]]) for n in names}
         src_only = {}
         for src in spec.sources:
@@ -142,7 +141,6 @@ class Coupling:
         self.source_conj = np.array([self.oidx[src.conjugate] for src in spec.sources], dtype=int)
         self._source_rows = [(j, self.uidx[src.input]) for j, src in enumerate(self.sources) if src.input in self.uidx]
         self._sou = None
-        self._src_t = None
         # the step vectors X[r] = [U, Y] (rows of one array) and the units' exchanges bound to each
         self.nu, self.ny = nu, ny
         self.rows = max(2, int(rows))
@@ -170,12 +168,6 @@ class Coupling:
         self._pairs = [None] + [self.X[r - 1:r + 1].reshape(-1) for r in range(1, self.rows)]
 
     # ---------------------------------------------------------------- values
-    def source_values(self, t: float) -> np.ndarray:
-        """Every source's value held over the step that starts at t."""
-        if self._src_t is None or self._src_t[0] != t:
-            self._src_t = (t, np.array([src(t) for src in self.sources]))
-        return self._src_t[1]
-
     def sources_on_unknowns(self, t: float) -> np.ndarray:
         """Sum of the sources on each unknown input at t (cached; do not modify)."""
         return self._sources(t)[0]
@@ -379,14 +371,6 @@ class CouplingAlgorithm:
 
     def _free(self, states):
         pass  # the states are the units' own snapshots (FmuUnit.snapshot), reused every step
-
-    @staticmethod
-    def _scale(*arrays) -> float:
-        m = 1.0
-        for a in arrays:
-            if a.size:
-                m = max(m, float(np.abs(a).max()))
-        return m
 
     def _unit_sensitivity(self, name, t, h, U, Y1, state):
         """d(outputs of unit)/d(its unknown inputs) over a step of h, by probing with rollback (cached per h)."""

@@ -310,29 +310,13 @@ class FmuUnit:
         ``values=None``: ``wio.arr`` holds the inputs already. Returns ``rio.arr`` itself (overwritten by
         the next read of ``rio``; copy to keep).
         """
-        lean = self._lean
-        if lean is None:
+        if self._lean is None:
             self.write(wio, wio.arr if values is None else values)
             self.do_step(t, h)
             return self.read(rio)
-        comp = self._comp_p
         if wio.n and values is not None:
             wio.arr[:] = values
-        t0 = perf_counter()
-        if wio.n:
-            st = lean["fmi2SetReal"](comp, wio.vr, wio.n_c, wio.buf)
-            if st > 1:
-                self._check("fmi2SetReal", st)
-        st = lean["fmi2DoStep"](comp, c_double(t), c_double(h), _TRUE)
-        if st > 1:
-            self._check("fmi2DoStep", st)
-        if rio.n:
-            st = lean["fmi2GetReal"](comp, rio.vr, rio.n_c, rio.buf)
-            if st > 1:
-                self._check("fmi2GetReal", st)
-        self.call_time += perf_counter() - t0
-        self.calls += 3
-        self.time = t + h
+        self.exchange_bound((wio.vr, wio.n_c, wio.buf, wio.n, rio.vr, rio.n_c, rio.buf, rio.n), t, h)
         return rio.arr
 
     def bind(self, in_refs, in_addresses, out_refs, out_addresses):
