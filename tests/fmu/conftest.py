@@ -7,17 +7,22 @@ import pytest
 from fmus.parameters import PlantParameters
 
 
-@pytest.fixture(scope="session")
-def native_dir(tmp_path_factory):
-    """Native Beam, BeamClamped, Object, Controller FMUs; the pythonfmu FMUs they derive from are in .pythonfmu/."""
+def _build_native(tmp_path_factory, folder, params, names=None):
+    """Native FMUs built from ``params`` into a new session folder (skips without a C compiler)."""
     from orchestrator.build import build_fmus
 
     cc = os.environ.get("CC", "cc")
     if shutil.which(cc) is None:
         pytest.skip(f"no C compiler ({cc}): the native backend needs one to build its FMUs")
-    out = tmp_path_factory.mktemp("native")
-    build_fmus(PlantParameters(), 4, str(out), backend="native")
+    out = tmp_path_factory.mktemp(folder)
+    build_fmus(params, 4, str(out), names=names, backend="native")
     return str(out)
+
+
+@pytest.fixture(scope="session")
+def native_dir(tmp_path_factory):
+    """Native Beam, BeamClamped, Object, Controller FMUs; the pythonfmu FMUs they derive from are in .pythonfmu/."""
+    return _build_native(tmp_path_factory, "native", PlantParameters())
 
 
 @pytest.fixture(scope="session")
@@ -29,11 +34,4 @@ def reference_dir(native_dir):
 @pytest.fixture(scope="session")
 def beam100_dir(tmp_path_factory):
     """Native Beam at N = 100 (400 unknowns: no refinement, the fused step); its pythonfmu FMU in .pythonfmu/."""
-    from orchestrator.build import build_fmus
-
-    cc = os.environ.get("CC", "cc")
-    if shutil.which(cc) is None:
-        pytest.skip(f"no C compiler ({cc}): the native backend needs one to build its FMUs")
-    out = tmp_path_factory.mktemp("native100")
-    build_fmus(PlantParameters(N=100), 4, str(out), names=["Beam"], backend="native")
-    return str(out)
+    return _build_native(tmp_path_factory, "native100", PlantParameters(N=100), names=["Beam"])

@@ -82,30 +82,28 @@ def sanitizer_available(tmp_path_factory):
     return True
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_runtime_under_address_and_undefined_behaviour_sanitizers(native_dir, tmp_path, sanitizer_available, name):
-    exe, code, err = _driver(native_dir, tmp_path, name, ["-O1", "-g", "-fno-omit-frame-pointer",
-                                                          "-fsanitize=address,undefined",
-                                                          "-fno-sanitize-recover=undefined"])
+def _check_under_sanitizers(fmu_dir, tmp_path, name, steps):
+    """The driver's checks (rollback, serialisation, refused calls, cycles) built with ASan + UBSan: clean."""
+    exe, code, err = _driver(fmu_dir, tmp_path, name, ["-O1", "-g", "-fno-omit-frame-pointer",
+                                                       "-fsanitize=address,undefined",
+                                                       "-fno-sanitize-recover=undefined"])
     assert code == 0, err
     env = dict(os.environ, ASAN_OPTIONS="detect_leaks=1:abort_on_error=0", UBSAN_OPTIONS="print_stacktrace=1")
-    r = subprocess.run([exe, "check", "3000"], capture_output=True, text=True, env=env, timeout=300)
+    r = subprocess.run([exe, "check", str(steps)], capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert f"ok {name}" in r.stdout
     assert "runtime error" not in r.stderr and "AddressSanitizer" not in r.stderr, r.stderr[-3000:]
 
 
+@pytest.mark.parametrize("name", NAMES)
+def test_runtime_under_address_and_undefined_behaviour_sanitizers(native_dir, tmp_path, sanitizer_available, name):
+    _check_under_sanitizers(native_dir, tmp_path, name, 3000)
+
+
 def test_fused_step_under_address_and_undefined_behaviour_sanitizers(beam100_dir, tmp_path, sanitizer_available):
     """The Beam at N = 100 takes the fused step (no refinement) and the twisted factorisation over long
-    recurrences: the same driver checks (rollback, serialisation, refused calls, cycles) under the sanitizers."""
-    exe, code, err = _driver(beam100_dir, tmp_path, "Beam", ["-O1", "-g", "-fno-omit-frame-pointer",
-                                                              "-fsanitize=address,undefined",
-                                                              "-fno-sanitize-recover=undefined"])
-    assert code == 0, err
-    env = dict(os.environ, ASAN_OPTIONS="detect_leaks=1:abort_on_error=0", UBSAN_OPTIONS="print_stacktrace=1")
-    r = subprocess.run([exe, "check", "2000"], capture_output=True, text=True, env=env, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "ok Beam" in r.stdout
+    recurrences: the same driver checks under the sanitizers."""
+    _check_under_sanitizers(beam100_dir, tmp_path, "Beam", 2000)
 
 
 def test_driver_runs_optimised(native_dir, tmp_path):
