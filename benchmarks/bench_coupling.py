@@ -112,7 +112,7 @@ def main(argv=None):
         fixed = [("jacobi", 0.01), ("gauss-seidel", 0.01), ("implicit", 0.01)]
     for alg, h in fixed:
         show(run_ours(spec, paths, tmp, f"{alg} h = {h * 1e3:g} ms", alg, h))
-    tols = {"jacobi": (1e-2, 5e-3, 3e-3), "gauss-seidel": (3e-2, 1e-2, 3e-3)}
+    tols = {"jacobi": (1e-2, 5e-3, 3e-3, 1e-3, 5e-4), "gauss-seidel": (3e-2, 1e-2, 3e-3)}
     if args.quick:
         tols = {"jacobi": (1e-2,), "gauss-seidel": (3e-2,)}
     for alg, ts in tols.items():

@@ -45,7 +45,7 @@ NS = {
 #: object.q_2 from the exact monolithic solution over the whole scenario in rad, the tolerance the test
 #: asserts in rad). How the steps were chosen: docs/coupling.md.
 VERIFIED_FIXED_STEPS = {
-    "closed_loop_step": (0.0025, 4.1e-4, 5e-4),
+    "closed_loop_step": (0.0025, 1.6e-4, 5e-4),   # 4.1e-4 rad with the earlier default controller
 }
 
 
