@@ -55,29 +55,15 @@ def run_ours(spec, paths, tmp, label, algorithm, h, step_control=None):
 
 
 def run_libcosim(spec, paths, tmp, h, T):
-    from libcosimpy.CosimExecution import CosimExecution
-    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
-    from libcosimpy.CosimObserver import CosimObserver
+    from orchestrator.libcosim import ssp_samples
 
     ssp = export_ssp(spec, paths, os.path.join(tmp, f"cl_{h}.ssp"), step_size=h)
-    log_output_level(CosimLogLevel.ERROR)
-    ex = CosimExecution.from_ssp_file(ssp)
-    obs = CosimObserver.create_last_value()
-    ex.add_observer(obs)
-    idx = ex.slave_index_from_instance_name("object")
-    ref = {v.name.decode(): v.reference for v in ex.slave_variables(idx)}["q_2"]
     every = max(1, int(round(0.01 / h)))
-    n = int(round(T / h)) // every
-    t, q = [0.0], [0.0]
     gc.collect()
-    t0 = time.perf_counter()
-    for k in range(1, n + 1):
-        ex.step(every)
-        t.append(k * every * h)
-        q.append(obs.last_real_values(idx, [ref])[0])
-    wall = time.perf_counter() - t0
-    return {"label": f"libcosim fixed step {h * 1e3:g} ms (SSP)", "steps": n * every, "rejected": 0, "wall": wall,
-            "t": np.array(t), "q": np.array(q), "created": float("nan"), "watchdog": "-"}
+    t, q, wall = ssp_samples(ssp, "object", "q_2", h, T, every=every, step_from_ssp=True)
+    return {"label": f"libcosim fixed step {h * 1e3:g} ms (SSP)", "steps": len(t) * every, "rejected": 0,
+            "wall": wall, "t": np.concatenate([[0.0], t]), "q": np.concatenate([[0.0], q]), "created": float("nan"),
+            "watchdog": "-"}
 
 
 def main(argv=None):

@@ -101,8 +101,8 @@ class Coupling:
             if src.input not in self.uidx:
                 src_only.setdefault(src.input, []).append(src)
         self.src_only_of = {n: [(p, srcs) for p, srcs in src_only.items() if p.unit == n] for n in names}
-        self.set_io = {n: units[n].real_io([units[n].ref(p.var) for p in unknowns[self.u_slice[n]]]
-                                           + [units[n].ref(p.var) for p, _ in self.src_only_of[n]]) for n in names}
+        self.set_io = {n: units[n].real_io([units[n].ref(p.var) for p in unknowns[self.u_slice[n]]]) for n in names}
+        #: inputs driven by sources only, set with their own fmi2SetReal before each step of the unit
         self.src_io = {n: units[n].real_io([units[n].ref(p.var) for p, _ in self.src_only_of[n]]) for n in names}
         self.constraint_index = {}
         for n, cons in self.constraints_of.items():
@@ -248,19 +248,16 @@ class Coupling:
         When U and Y1 are the views of a step vector (:attr:`X`) the unit reads and writes them in place.
         """
         unit, src_only = self.units[name], self.src_only_of[name]
+        if src_only:
+            unit.write(self.src_io[name], [sum(src(t) for src in srcs) for _, srcs in src_only])
         hit = self._rows.get(id(U))
         b = hit[2][name] if hit is not None and Y1 is hit[1] and U is self.Uv[hit[0]] else None
         if b is not None:
-            if src_only:
-                unit.write(self.src_io[name], [sum(src(t) for src in srcs) for _, srcs in src_only])
             unit.exchange_bound(b, t, h)
             return
         io, rio = self.set_io[name], self.read_io[name]
-        usl = self.u_slice[name]
-        if src_only:
-            io.arr[:] = np.concatenate([U[usl], [sum(src(t) for src in srcs) for _, srcs in src_only]])
-        elif io.n:
-            io.arr[:] = U[usl]
+        if io.n:
+            io.arr[:] = U[self.u_slice[name]]
         unit.exchange_step(io, None, t, h, rio)  # fills rio.arr
         Y1[self.y_slice[name]] = rio.arr
 

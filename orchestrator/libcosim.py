@@ -1,11 +1,11 @@
-"""One FMU in a libcosim execution (package libcosimpy): an independent FMI importer.
+"""libcosim (package libcosimpy) as an independent FMI importer: one FMU, or an exported SSP.
 
 Used by the tests and benchmarks to run the suite's FMUs outside fmpy; libcosimpy is a test
-extra, imported only when a :class:`LibcosimUnit` is made.
+extra, imported only when a :class:`LibcosimUnit` is made or :func:`ssp_samples` runs.
 """
 from __future__ import annotations
 
-__all__ = ["LibcosimUnit"]
+__all__ = ["LibcosimUnit", "ssp_samples"]
 
 _CAUSALITY = {"input": 0, "output": 2}  # libcosimpy CosimVariableCausality: INPUT = 0, OUTPUT = 2
 
@@ -56,3 +56,36 @@ class LibcosimUnit:
 
     def step(self, count: int = 1) -> None:
         self.ex.step(count)
+
+
+def ssp_samples(ssp: str, instance: str, variable: str, h: float, stop_time: float, every: int = 1,
+                step_from_ssp: bool = False):
+    """Run ``ssp`` under libcosim's fixed-step algorithm; one real variable every ``every`` steps of ``h``.
+
+    ``step_from_ssp``: take the step from the SSP's default experiment (``h`` must be that step);
+    otherwise libcosim is given ``h``. Returns (times, values, wall seconds of the stepping loop),
+    the times k * every * h for k = 1 .. round(stop_time / h) // every; a failed step raises RuntimeError.
+    """
+    from time import perf_counter
+
+    import numpy as np
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimObserver import CosimObserver
+
+    log_output_level(CosimLogLevel.ERROR)
+    ex = (CosimExecution.from_ssp_file(ssp) if step_from_ssp
+          else CosimExecution.from_ssp_file(ssp, step_size=int(round(h * 1e9))))
+    obs = CosimObserver.create_last_value()
+    ex.add_observer(obs)
+    idx = ex.slave_index_from_instance_name(instance)
+    ref = {v.name.decode(): v.reference for v in ex.slave_variables(idx)}[variable]
+    n = int(round(stop_time / h)) // every
+    t, q = [], []
+    t0 = perf_counter()
+    for k in range(1, n + 1):
+        if not ex.step(every):
+            raise RuntimeError(f"libcosim: the step to t = {k * every * h:g} s of {ssp} failed")
+        t.append(k * every * h)
+        q.append(obs.last_real_values(idx, [ref])[0])
+    return np.array(t), np.array(q), perf_counter() - t0

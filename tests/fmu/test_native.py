@@ -276,26 +276,16 @@ def test_closed_loop_q2_native_equals_pythonfmu_full_horizon(tmp_path, native_di
 
 
 def test_libcosim_runs_the_exported_ssp_of_native_units(tmp_path, native_dir):
-    from libcosimpy.CosimExecution import CosimExecution
-    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
-    from libcosimpy.CosimObserver import CosimObserver
+    from orchestrator.libcosim import ssp_samples
 
     spec = to_clamped(load_scenario(SCENARIO))
     paths = {n: os.path.join(native_dir, u.fmu) for n, u in spec.units.items()}
     ssp = export_ssp(spec, paths, str(tmp_path / "closed_loop_native.ssp"))
     h, T = 0.01, 3.0
     ours = _q2(spec, tmp_path / "ours", native_dir, "jacobi", T)[1:]
-    log_output_level(CosimLogLevel.ERROR)
-    ex = CosimExecution.from_ssp_file(ssp, step_size=int(round(h * 1e9)))
-    obs = CosimObserver.create_last_value()
-    ex.add_observer(obs)
-    idx = ex.slave_index_from_instance_name("object")
-    ref = {v.name.decode(): v.reference for v in ex.slave_variables(idx)}["q_2"]
-    theirs = []
-    for _ in range(int(round(T / h))):
-        assert ex.step(1)
-        theirs.append(obs.last_real_values(idx, [ref])[0])
-    assert np.abs(ours - np.array(theirs)).max() <= 1e-8 * np.abs(ours).max()
+    _, theirs, _ = ssp_samples(ssp, "object", "q_2", h, T)
+    assert len(theirs) == len(ours)
+    assert np.abs(ours - theirs).max() <= 1e-8 * np.abs(ours).max()
 
 
 def test_scenario_backend_is_validated(tmp_path):

@@ -106,10 +106,7 @@ def test_gauss_seidel_is_first_order_and_keeps_the_clamp(tmp_path, fmu_dir, scen
 
 
 def test_libcosim_runs_exported_ssp_like_our_jacobi(tmp_path, fmu_dir, scenario_path):
-    from libcosimpy.CosimExecution import CosimExecution
-    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
-    from libcosimpy.CosimObserver import CosimObserver
-
+    from orchestrator.libcosim import ssp_samples
     from orchestrator.master import resolve_fmus
 
     spec = to_clamped(load_scenario(scenario_path("closed_loop_step")))
@@ -117,16 +114,6 @@ def test_libcosim_runs_exported_ssp_like_our_jacobi(tmp_path, fmu_dir, scenario_
     ssp = export_ssp(spec, paths, str(tmp_path / "closed_loop.ssp"))
     h, T = 0.01, 5.0
     res, ours = run(spec, tmp_path, fmu_dir, "jacobi_clamped", algorithm="jacobi", stop_time=T)
-    log_output_level(CosimLogLevel.ERROR)
-    ex = CosimExecution.from_ssp_file(ssp, step_size=int(round(h * 1e9)))
-    obs = CosimObserver.create_last_value()
-    ex.add_observer(obs)
-    idx = ex.slave_index_from_instance_name("object")
-    ref = {v.name.decode(): v.reference for v in ex.slave_variables(idx)}["q_2"]
-    theirs = []
-    for _ in range(int(round(T / h))):
-        ex.step(1)
-        theirs.append(obs.last_real_values(idx, [ref])[0])
-    theirs = np.array(theirs)
+    _, theirs, _ = ssp_samples(ssp, "object", "q_2", h, T)
     q = ours["object.q_2"][1:]
     assert np.abs(q - theirs).max() <= 1e-8 * np.abs(q).max()

@@ -173,9 +173,7 @@ JACOBI_TOL = 5e-3
 
 def test_libcosim_on_exported_ssp_agrees_with_monolithic_over_whole_run(tmp_path, fmu_dir, closed, exact):
     """libcosim's own fixed-step algorithm, at the step the SSP's default experiment carries, over 100 s."""
-    from libcosimpy.CosimExecution import CosimExecution
-    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
-    from libcosimpy.CosimObserver import CosimObserver
+    from orchestrator.libcosim import ssp_samples
 
     spec = to_clamped(closed)
     paths = resolve_fmus(spec, fmu_dir)
@@ -183,20 +181,10 @@ def test_libcosim_on_exported_ssp_agrees_with_monolithic_over_whole_run(tmp_path
     step, _, tol = VERIFIED_FIXED_STEPS["closed_loop_step"]
     assert warning is None and h == step
     ssp = export_ssp(spec, paths, str(tmp_path / "cl.ssp"), step_size=h)
-    log_output_level(CosimLogLevel.ERROR)
-    ex = CosimExecution.from_ssp_file(ssp)                       # the step comes from the SSP's default experiment
-    obs = CosimObserver.create_last_value()
-    ex.add_observer(obs)
-    idx = ex.slave_index_from_instance_name("object")
-    ref = {v.name.decode(): v.reference for v in ex.slave_variables(idx)}["q_2"]
-    every = 4                                                    # sample every 4 steps (10 ms)
-    n = int(round(spec.stop_time / h)) // every
-    t, q = [], []
-    for k in range(1, n + 1):
-        ex.step(every)
-        t.append(k * every * h)
-        q.append(obs.last_real_values(idx, [ref])[0])
-    dev = deviation({"time": np.array(t), "object.q_2": np.array(q)}, exact)
+    # the step comes from the SSP's default experiment; sampled every 10 ms
+    t, q, _ = ssp_samples(ssp, "object", "q_2", h, spec.stop_time, every=max(1, int(round(0.01 / h))),
+                          step_from_ssp=True)
+    dev = deviation({"time": t, "object.q_2": q}, exact)
     assert t[-1] == pytest.approx(spec.stop_time)
     assert dev.max() <= tol, dev.max()
     # and the unverified step warns
