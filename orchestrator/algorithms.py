@@ -29,6 +29,7 @@ import math
 
 import numpy as np
 
+from .fmu import FmuCallError
 from .system import SystemSpec
 
 __all__ = ["AlgorithmError", "Coupling", "CouplingAlgorithm", "Jacobi", "GaussSeidel", "Implicit", "make_algorithm"]
@@ -166,6 +167,11 @@ class Coupling:
         self._res_mats = (self.bond_mask.astype(float), 0.5 * self.Ry, 0.5 * self.Ry + self.Rc)
         self._Rpair = np.hstack([np.zeros((nu, nu)), self._res_mats[1], np.diag(self._res_mats[0]), self._res_mats[2]])
         self._pairs = [None] + [self.X[r - 1:r + 1].reshape(-1) for r in range(1, self.rows)]
+        #: the residual as one term per row of each matrix, ((ru U + c0 Y0[o0]) + c1 Y1[o1]) - rhs, evaluated in
+        #: this order by the Python path and the compiled kernel alike (None: a row has more terms)
+        self.residual_terms = _row_terms(self._res_mats)
+        #: why the compiled kernel cannot step this coupling (None: nothing known against it)
+        self.kernel_unsupported = None
 
     # ---------------------------------------------------------------- values
     def sources_on_unknowns(self, t: float) -> np.ndarray:
@@ -201,8 +207,15 @@ class Coupling:
         return self._sources(t)[2]
 
     def residual(self, U, Y0, Y1, t) -> np.ndarray:
-        """r = Ru U + Ry (Y0 + Y1)/2 + Rc Y1 - rhs(t): one product when Y0, [U, Y1] are two consecutive step
-        vectors (the rows [U0, Y0, U, Y1] are one contiguous vector)."""
+        """r = Ru U + Ry (Y0 + Y1)/2 + Rc Y1 - rhs(t).
+
+        With one term per row (:attr:`residual_terms`: every bond and constraint of this suite) in the fixed
+        order ((ru U + c0 Y0[o0]) + c1 Y1[o1]) - rhs, the kernel's order; otherwise one product when Y0,
+        [U, Y1] are two consecutive step vectors (the rows [U0, Y0, U, Y1] are one contiguous vector)."""
+        terms = self.residual_terms
+        if terms is not None:
+            ru, c0, o0, c1, o1 = terms
+            return ((ru * U + c0 * Y0.take(o0)) + c1 * Y1.take(o1)) - self._sources(t)[2]
         r = self.row_of(U, Y1)
         if r and Y0 is self.Yv[r - 1]:
             return self._Rpair @ self._pairs[r] - self._sources(t)[2]
@@ -287,6 +300,8 @@ class CouplingAlgorithm:
         self._row = 0     # the step vector holding U and Y
         self._sens = {}
         self._sens_inv = {}
+        #: the compiled kernel taking the steps (orchestrator.kernel.BlockStepper), or None
+        self.kernel = None
         self.stats = {"probes": 0, "corrections": 0, "jacobian_refreshes": 0, "rollbacks": 0}
 
     def initialize(self, t0: float) -> None:
@@ -307,10 +322,37 @@ class CouplingAlgorithm:
     def step(self, t: float, h: float):
         """One macro step from t to t + h; returns (U held, Y at t, Y at t + h).
 
-        The returned arrays are the coupling's step vectors: valid until the step after next.
+        The returned arrays are the coupling's step vectors: valid until the step after next. Taken by
+        the compiled kernel when one is attached (:mod:`orchestrator.kernel`), else by :meth:`advance`.
         """
+        if self.kernel is not None:
+            Y0 = self.Y
+            done, error = self.kernel.run((t,), h)
+            if error is not None:
+                raise error
+            return self.U, Y0, self.Y
+        return self._python_step(t, h)
+
+    def steps(self, ts, h: float):
+        """Macro steps of size h from each of the times ``ts`` in turn (their rows written in the ring).
+
+        Returns ``(done, error)``: the number of complete steps and None, or the FmuCallError that
+        stopped the next one. With the kernel one call for the whole block.
+        """
+        if self.kernel is not None:
+            return self.kernel.run(ts, h)
+        for i, t in enumerate(ts):
+            try:
+                self._python_step(t, h)
+            except FmuCallError as exc:
+                return i, exc
+        return len(ts), None
+
+    def _python_step(self, t: float, h: float, start: int = 0):
+        """:meth:`step` by :meth:`advance`; ``start`` > 0: the rest of a step the kernel began (from that
+        unit in the stepping order on: the held inputs and the outputs of the units before are in place)."""
         Y0 = self.Y
-        U, Y1 = self.advance(t, h, Y0)
+        U, Y1 = self.advance(t, h, Y0) if not start else self.advance(t, h, Y0, start)
         r = self.c.row_of(U, Y1)
         if r is None:  # an algorithm that made its own arrays: into the next row, so the rows stay in step order
             Ut, Yt = self._target()
@@ -431,6 +473,29 @@ class CouplingAlgorithm:
                              f"{max(abs(m) for m in miss):.3e}")
 
 
+def _row_terms(mats):
+    """(ru, c0, o0, c1, o1) of the residual matrices (mask, Y0 matrix, Y1 matrix) when every row of the two
+    matrices has at most one nonzero (index 0 and factor 0.0 where it has none), else None."""
+    ru, A0, A1 = mats
+    out = [np.asarray(ru, dtype=float).copy()]
+    for A in (A0, A1):
+        idx, fac = np.zeros(A.shape[0], dtype=np.int64), np.zeros(A.shape[0])
+        for i in range(A.shape[0]):
+            nz = np.flatnonzero(A[i])
+            if len(nz) > 1:
+                return None
+            if len(nz):
+                idx[i], fac[i] = nz[0], A[i, nz[0]]
+        out += [fac, idx]
+    return tuple(out)
+
+
+def _newton_update(Jinv, r, U) -> None:
+    """U -= Jinv @ r, summed column by column (d = ((J[:, 0] r0 + J[:, 1] r1) + ...): the kernel's order)."""
+    d = np.multiply(Jinv, r).cumsum(axis=1)[:, -1]
+    U -= d
+
+
 def _constraint_miss(yc, target, uc, tol):
     """None when the constrained outputs ``yc`` meet ``target`` within tol * max(1, |yc|, |uc|), else the miss.
 
@@ -474,11 +539,12 @@ class Jacobi(CouplingAlgorithm):
 
     name = "jacobi"
 
-    def advance(self, t, h, Y0):
+    def advance(self, t, h, Y0, start=0):
         c = self.c
         U, Y1 = self._target()
-        c.explicit_inputs_into(self.U, Y0, t, U)
-        for name, unit, bound in c.order_plans[self._row + 1 if self._row + 1 < c.rows else 0]:
+        if not start:
+            c.explicit_inputs_into(self.U, Y0, t, U)
+        for name, unit, bound in c.order_plans[self._row + 1 if self._row + 1 < c.rows else 0][start:]:
             if bound is not None:   # one exchange in place (the common case)
                 unit.exchange_bound(bound, t, h)
             else:
@@ -491,12 +557,13 @@ class GaussSeidel(CouplingAlgorithm):
 
     name = "gauss-seidel"
 
-    def advance(self, t, h, Y0):
+    def advance(self, t, h, Y0, start=0):
         c = self.c
         U, Ynew = self._target()
-        U[:] = self.U
-        Ynew[:] = Y0
-        for name in c.spec.order:
+        if not start:
+            U[:] = self.U
+            Ynew[:] = Y0
+        for name in c.spec.order[start:]:
             mine = c.u_slice[name]
             U[mine] = c.explicit_inputs(U, Ynew, t)[mine]  # only this unit's inputs: the others are held
             self._constrained_step(name, t, h, U, Ynew)
@@ -560,7 +627,7 @@ class Implicit(CouplingAlgorithm):
                         self._sens.pop((name, h), None)
                         self._sens_inv.pop((name, h), None)
                 self._jacobian(t, h, U, Y1, states)
-                U -= self._jac_inv[h] @ r
+                _newton_update(self._jac_inv[h], r, U)
                 self._restore(states, t)
                 self._step_all(t, h, U, Y1)
                 r = c.residual(U, Y0, Y1, t)

@@ -268,7 +268,7 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
                step_size: float | None = None, stop_time: float | None = None, progress: bool = True,
                record_every: int = 1, paths: dict | None = None, *, output: RunOutput | None = None,
                max_steps: float = DEFAULT_MAX_STEPS, rebuild: bool = False,
-               watchdog: WatchdogSettings | None = None, step_control=None) -> RunResult:
+               watchdog: WatchdogSettings | None = None, step_control=None, kernel: bool | None = None) -> RunResult:
     """Co-simulate ``spec``; writes ``out/results.csv``, ``out/energy_history.csv`` and ``out/energy.json``.
 
     Parameters
@@ -284,7 +284,9 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
     ``watchdog`` (default: the scenario's, see :class:`orchestrator.observers.EnergyWatchdog`)
     checks the energy the coupling creates; ``step_control``
     (:class:`orchestrator.step_control.StepControlSettings`, default the scenario's)
-    with mode ``energy`` lets the bond residuals choose the steps.
+    with mode ``energy`` lets the bond residuals choose the steps. ``kernel`` (default: whenever it can)
+    lets the compiled block-stepping kernel take the steps (:mod:`orchestrator.kernel`; native units and
+    a C compiler), ``False`` keeps the Python path; ``energy.json`` says which ran (``"stepper"``).
 
     Raises
     ------
@@ -320,14 +322,20 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
         output.open(header)
         try:
             return _execute(spec, out, paths, algorithm, grid, record, record_every, progress, output, watchdog,
-                            step_control)
+                            step_control, kernel)
         finally:
             if own:
                 output.release()
 
 
+def _attach_kernel(alg):
+    from .kernel import attach_kernel
+
+    return attach_kernel(alg)
+
+
 def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, output, watchdog,
-             step_control) -> RunResult:
+             step_control, kernel=None) -> RunResult:
     """Instantiate, step and finish one run in an opened output folder (see :func:`run_system`)."""
     units = {}
     recorder = monitor = history = alg = ctrl = buffer = None
@@ -335,6 +343,7 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
     error = None      # (status, message, exception)
     started = _time.perf_counter()
     loop = None       # (start time, FMI time, FMI calls) when the stepping loop began
+    stepper = None    # "kernel", or "python: <why not the kernel>"
     bar = Progress(grid.stop, progress)
     try:
         for name in spec.units:
@@ -344,6 +353,9 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
         coupling = Coupling(spec, units, watch=record + EnergyMonitor.watched(units), rows=STEP_BLOCK + 1)
         alg = make_algorithm(algorithm, coupling)
         alg.initialize(0.0)
+        stepper = "python: " + (_attach_kernel(alg) or "") if kernel is not False else "python: asked for"
+        if alg.kernel is not None:
+            stepper = "kernel"
         recorder = Recorder(os.path.join(out, "results.csv"), coupling, record, every=record_every)
         recorder.sample(0.0)
         history = CsvWriter(os.path.join(out, "energy_history.csv"), HISTORY_COLUMNS)
@@ -354,10 +366,11 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
             from .step_control import EnergyStepController
 
             ctrl = EnergyStepController(coupling, step_control, grid.h)
-            steps = _controlled_steps(alg, ctrl, grid)
+            _step_loop(_controlled_steps(alg, ctrl, grid), buffer, recorder, output, bar, pos)
+        elif alg.kernel is not None:
+            _block_loop(alg, grid, buffer, recorder, output, bar, pos)
         else:
-            steps = _fixed_steps(alg, grid)
-        _step_loop(steps, buffer, recorder, output, bar, pos)
+            _step_loop(_fixed_steps(alg, grid), buffer, recorder, output, bar, pos)
         buffer.flush()                     # the watchdog decides on the last block too
     except FmuCallError as exc:
         error = ("failed", str(exc), exc)
@@ -400,7 +413,7 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
              "loop_time_s": loop_end - loop[0] if loop else None,
              "loop_fmi_call_time_s": fmi_time - loop[1] if loop else None,
              "loop_fmi_calls": fmi_calls - loop[2] if loop else None,
-             "stats": alg.stats if alg else {}}
+             "stats": alg.stats if alg else {}, "stepper": stepper}
     if ctrl is not None:
         extra["step_control"] = ctrl.report()
         extra["step_size"] = None
@@ -523,3 +536,45 @@ def _step_loop(steps, buffer, recorder, output, bar, pos):
                 buffer.flush()
                 recorder.flush()
                 output.update(t=t1, steps_done=k)
+
+
+def _block_loop(alg, grid, buffer, recorder, output, bar, pos):
+    """The fixed steps of ``grid`` taken by the compiled kernel a block at a time (:func:`_step_loop`'s
+    contract: the observers get the same blocks of steps, a failing step ends the run after the steps
+    before it were handed over, ``pos`` as the step loop keeps it).
+
+    Each call takes the steps up to the observers' next block boundary (:attr:`StepBuffer.room`) and
+    never across the shorter final step; signals and the wall-clock schedule are looked at between blocks.
+    """
+    now = _time.perf_counter()
+    next_tick, next_status = now + TICK, now + STATUS_EVERY
+    if stop_requested() is not None:
+        raise _Stopped(stop_requested())
+    clock = _time.perf_counter
+    k, total, n_full = 0, grid.steps, grid.n_full
+    while k < total:
+        n = min(buffer.room(), total - k)
+        if k < n_full:
+            n = min(n, n_full - k)
+        h = grid.final_step if k == n_full else grid.h
+        pts = grid.points(k, k + n)
+        done, error = alg.steps(pts[:-1], h)
+        if done:
+            # as the step loop counts: a failing observer at the block's last step leaves that step uncounted
+            pos[0], pos[1] = k + done - 1, pts[done - 1] if done > 1 else pos[1]
+            buffer.steps_complete(k, pts[1:done + 1], h, alg._row, k + done == total)
+            k += done
+            pos[0], pos[1] = k, pts[done]
+        if error is not None:
+            raise error
+        if stop_requested() is not None:
+            raise _Stopped(stop_requested())
+        now = clock()
+        if now >= next_tick:
+            next_tick = now + TICK
+            bar.update(pos[1], now)
+            if now >= next_status:
+                next_status = now + STATUS_EVERY
+                buffer.flush()
+                recorder.flush()
+                output.update(t=pos[1], steps_done=k)

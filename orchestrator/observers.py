@@ -476,6 +476,33 @@ class StepBuffer:
         if len(t) == self.block_size:
             self.flush()
 
+    def room(self) -> int:
+        """Steps the current block still takes before it is handed over."""
+        return self.block_size - len(self._t1)
+
+    def steps_complete(self, k0, t1, h, row: int, last: bool = False) -> None:
+        """Many complete steps at once (:meth:`step_complete` for each, without per-step Python): steps k0, ...
+        ending at the times ``t1`` (a list), all of size h, the last of them in the coupling's row ``row``
+        and the others in the rows before it.
+
+        At most :meth:`room` steps; the block is handed over when it is full.
+        """
+        n = len(t1)
+        if not n:
+            return
+        c = self.c
+        first = (row - n + 1) % c.rows
+        t = self._t1
+        if n > self.room() or (t and first != (self._row0 + len(t)) % c.rows):
+            raise RuntimeError(f"internal error: steps {k0}..{k0 + n - 1} do not follow the buffered block")
+        if not t:
+            self._k0, self._row0 = k0, first
+        t.extend(t1)
+        self._h.extend([h] * n)
+        self._last = last
+        if len(t) == self.block_size:
+            self.flush()
+
     def flush(self) -> None:
         """Hand the buffered steps to every observer; raises the first observer error after all had them."""
         n = len(self._t1)
