@@ -237,6 +237,13 @@ _NEG_EXP1 = re.compile(rb"e-(?=\d[,\n])")   # literal replacements (no group): n
 _POS_EXP = re.compile(rb"e(?=\d)")
 
 
+def _compiled_layout(s: bytes):
+    """orjson's nested array as repr-layout CSV lines by the compiled kernel (None without it)."""
+    from fmus.native.kernel import csv_rows_from_json
+
+    return csv_rows_from_json(s)
+
+
 def _format_rows(block: np.ndarray) -> bytes:
     """Rows as CSV text: shortest round-trip repr of every number, ``-0`` written as ``0``.
 
@@ -250,6 +257,9 @@ def _format_rows(block: np.ndarray) -> bytes:
     if a.ndim != 2 or not a.size or _orjson is None or not np.isfinite(a).all():
         return _format_rows_repr(np.atleast_2d(a))
     s = _orjson.dumps(a, option=_orjson.OPT_SERIALIZE_NUMPY)       # b"[[x,y],[z,w]]"
+    fixed = _compiled_layout(s)
+    if fixed is not None:        # the same fix-ups in one compiled pass (fmus/native/kernel.c)
+        return fixed
     s = b"\n".join(s[2:-2].split(b"],[")) + b"\n"                  # (split and join: faster than replace)
     s = _fixed_e5_to_exponent(s)
     if b"e" in s:

@@ -323,6 +323,67 @@ KP_EXPORT long kp_run(kp_plan *p, size_t row, size_t n, const double *t, double 
     return (long)n;
 }
 
+/*
+ * The recorder's rows as CSV text in repr's layout, from orjson's "[[a,b],[c,d]]" of a float array
+ * (orchestrator.lifecycle._format_rows; its Python fix-ups are the reference): rows on lines, and the
+ * three places where orjson's shortest round-trip digits are laid out differently from repr's --
+ * 1e-5 <= |x| < 1e-4 in fixed notation (0.0000D... -> D....e-05), a one-digit negative exponent
+ * (e-7 -> e-07) and a positive exponent without its sign (e16 -> e+16). One pass; `out` holds at least
+ * 2 n + 2 bytes. Returns the length written, or (size_t)-1 when `in` is not such a nested array.
+ */
+static size_t emit_number(const char *tok, size_t len, char *out)
+{
+    size_t k = 0, o = 0, p;
+    if (len && tok[0] == '-') out[o++] = tok[k++];
+    if (len - k > 6 && memcmp(tok + k, "0.0000", 6) == 0 && tok[k + 6] >= '1' && tok[k + 6] <= '9') {
+        out[o++] = tok[k + 6];
+        if (len > k + 7) {
+            out[o++] = '.';
+            memcpy(out + o, tok + k + 7, len - k - 7);
+            o += len - k - 7;
+        }
+        memcpy(out + o, "e-05", 4);
+        return o + 4;
+    }
+    for (p = k; p < len; p++) {
+        char c = tok[p];
+        out[o++] = c;
+        if (c != 'e' || p + 1 >= len) continue;
+        if (tok[p + 1] == '-') {
+            out[o++] = '-';
+            p++;
+            if (len - p - 1 == 1) out[o++] = '0';   /* exactly one exponent digit follows */
+        } else if (tok[p + 1] >= '0' && tok[p + 1] <= '9') {
+            out[o++] = '+';
+        }
+    }
+    return o;
+}
+
+KP_EXPORT size_t kp_json_rows_to_csv(const char *in, size_t n, char *out)
+{
+    size_t i = 2, end, o = 0;
+    if (!in || !out || n < 4 || in[0] != '[' || in[1] != '[' || in[n - 1] != ']' || in[n - 2] != ']')
+        return (size_t)-1;
+    end = n - 2;
+    while (i < end) {
+        size_t j = i;
+        while (j < end && in[j] != ',' && in[j] != ']') j++;
+        o += emit_number(in + i, j - i, out + o);
+        if (j >= end) break;
+        if (in[j] == ',') {
+            out[o++] = ',';
+            i = j + 1;
+        } else {                                /* "],[": the next row */
+            if (j + 2 >= end || in[j + 1] != ',' || in[j + 2] != '[') return (size_t)-1;
+            out[o++] = '\n';
+            i = j + 3;
+        }
+    }
+    out[o++] = '\n';
+    return o;
+}
+
 /* The size of the plan structure, so that the loader can check its layout. */
 KP_EXPORT size_t kp_plan_size(void) { return sizeof(kp_plan); }
 KP_EXPORT size_t kp_unit_size(void) { return sizeof(kp_unit); }

@@ -26,7 +26,7 @@ from ctypes import POINTER, c_double, c_int, c_long, c_size_t, c_ubyte, c_uint, 
 from pathlib import Path
 
 __all__ = ["KernelPlan", "KernelUnit", "load_kernel", "unavailable_reason", "KERNEL_SOURCE", "kernel_flags",
-           "JACOBI", "GAUSS_SEIDEL", "IMPLICIT", "DONE", "FMU_ERROR", "HANDBACK", "CALLS"]
+           "csv_rows_from_json", "JACOBI", "GAUSS_SEIDEL", "IMPLICIT", "DONE", "FMU_ERROR", "HANDBACK", "CALLS"]
 
 KERNEL_SOURCE = Path(__file__).resolve().parent / "kernel.c"
 JACOBI, GAUSS_SEIDEL, IMPLICIT = 0, 1, 2
@@ -129,6 +129,8 @@ def _load():
     lib.kp_run.restype = c_long
     lib.kp_run.argtypes = [POINTER(KernelPlan), c_size_t, c_size_t, POINTER(c_double), c_double,
                            POINTER(c_double), c_size_t]
+    lib.kp_json_rows_to_csv.restype = c_size_t
+    lib.kp_json_rows_to_csv.argtypes = [ctypes.c_char_p, c_size_t, c_void_p]
     lib.kp_plan_size.restype = c_size_t
     lib.kp_unit_size.restype = c_size_t
     if lib.kp_plan_size() != ctypes.sizeof(KernelPlan) or lib.kp_unit_size() != ctypes.sizeof(KernelUnit):
@@ -148,6 +150,25 @@ def unavailable_reason() -> str | None:
     """Why :func:`load_kernel` returns None (None when the kernel is available)."""
     load_kernel()
     return _STATE["reason"]
+
+
+_CSV = {"buf": None}
+
+
+def csv_rows_from_json(s: bytes):
+    """orjson's ``[[a,b],[c,d]]`` of a float array as CSV lines in repr's layout (see kernel.c), or None
+    without the compiled kernel."""
+    lib = load_kernel()
+    if lib is None:
+        return None
+    need = 2 * len(s) + 2
+    buf = _CSV["buf"]
+    if buf is None or len(buf) < need:
+        buf = _CSV["buf"] = ctypes.create_string_buffer(max(need, 1 << 16))
+    n = lib.kp_json_rows_to_csv(s, len(s), ctypes.addressof(buf))
+    if n == ctypes.c_size_t(-1).value:
+        return None
+    return ctypes.string_at(buf, n)
 
 
 def _reset() -> None:

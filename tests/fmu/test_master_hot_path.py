@@ -208,3 +208,143 @@ def test_watchdog_blocks_are_short_first_and_after_a_violation(tmp_path, native_
     assert set(tight[:-1]) == {WATCHDOG_BLOCK} and sum(tight) == 1200
     report = json.load(open(tmp_path / "tight" / "energy.json"))["watchdog"]
     assert report["status"] == "warned" and report["first_violation"]["time"] <= 0.5
+
+
+# ---------------------------------------------------------------- the compiled block-stepping kernel
+def _kernel_available():
+    from fmus.native.kernel import load_kernel, unavailable_reason
+
+    if load_kernel() is None:
+        pytest.skip(f"block-stepping kernel unavailable: {unavailable_reason()}")
+
+
+def _pair(tmp_path, native_dir, spec, algorithm, stop_time, **kw):
+    """The same run by the kernel and by the Python path: (kernel run, Python run)."""
+    _kernel_available()
+    fast = _run(spec, tmp_path / "kernel", native_dir, algorithm, stop_time=stop_time, **kw)
+    slow = _run(spec, tmp_path / "python", native_dir, algorithm, stop_time=stop_time, kernel=False, **kw)
+    assert fast[0].energy["stepper"] == "kernel"
+    assert slow[0].energy["stepper"] == "python: asked for"
+    return fast, slow
+
+
+KERNEL_CASES = [(a, cl) for a in ("jacobi", "gauss-seidel", "implicit") for cl in (False, True)]
+
+
+@pytest.mark.parametrize("algorithm,clamped", KERNEL_CASES)
+def test_kernel_writes_the_python_paths_bits_over_ten_thousand_steps(tmp_path, native_dir, algorithm, clamped):
+    """10^4 macro steps of 0.01 s: results.csv (every unit output recorded) and the energy books identical."""
+    fast, slow = _pair(tmp_path, native_dir, _spec(not clamped), algorithm, 100.0)
+    assert fast[0].steps == slow[0].steps == 10000
+    assert fast[1] == slow[1]
+    assert fast[2] == slow[2]
+    assert fast[0].stats == slow[0].stats
+    assert fast[0].energy["loop_fmi_calls"] == slow[0].energy["loop_fmi_calls"]
+
+
+@pytest.mark.parametrize("algorithm", ["jacobi", "gauss-seidel"])
+def test_kernel_with_energy_controlled_steps_writes_the_same_bits(tmp_path, native_dir, algorithm):
+    """The controller (Python) chooses and rejects steps; the kernel takes each step: the same run."""
+    ctrl = StepControlSettings("energy", max_step=0.05, first_step=0.05)
+    fast, slow = _pair(tmp_path, native_dir, _spec(), algorithm, 10.0, step_control=ctrl)
+    assert fast[0].energy["step_control"]["rejected"] > 0
+    assert fast[0].energy["step_control"]["accepted"] == slow[0].energy["step_control"]["accepted"]
+    assert fast[1] == slow[1] and fast[2] == slow[2]
+
+
+def test_kernel_with_sources_switching_inside_a_block_and_source_only_inputs(tmp_path, native_dir):
+    """A sine and a step that starts inside a block (per-step source records), and the open loop, whose
+    torques are driven by sources only (their own fmi2SetReal): the same bits."""
+    from dataclasses import replace
+
+    spec = _spec()
+    spec.sources = [replace(spec.sources[0], kind="sine", frequency=0.7), replace(spec.sources[1], start=1.234),
+                    spec.sources[2]]
+    for algorithm in ("jacobi", "implicit"):
+        fast, slow = _pair(tmp_path / algorithm, native_dir, spec, algorithm, 12.0)
+        assert fast[1] == slow[1] and fast[2] == slow[2]
+    open_loop = load_scenario(os.path.join(ROOT, "scenarios", "open_loop_step.toml"))
+    fast, slow = _pair(tmp_path / "open", native_dir, open_loop, "gauss-seidel", 12.0)
+    assert fast[1] == slow[1] and fast[2] == slow[2]
+
+
+def _failing(tmp_path, native_dir, spec, algorithm, stop_time, **kw):
+    """Both paths of a run that fails: (energy.json, results.csv bytes, message) of each."""
+    _kernel_available()
+    out = []
+    for kernel in (None, False):
+        d = tmp_path / ("kernel" if kernel is None else "python")
+        paths = {n: os.path.join(native_dir, u.fmu) for n, u in spec.units.items()}
+        with pytest.raises(master.RunFailed) as err:
+            run_system(spec, str(d), algorithm=algorithm, stop_time=stop_time, progress=False, paths=paths,
+                       kernel=kernel, **kw)
+        energy = json.load(open(d / "energy.json"))
+        out.append((energy, open(d / "results.csv", "rb").read(), str(err.value).replace(str(d), "OUT")))
+    assert out[0][0]["stepper"] == "kernel"
+    return out
+
+
+@pytest.mark.parametrize("algorithm", ["jacobi", "implicit"])
+def test_an_fmu_error_inside_a_block_stops_at_the_same_step_with_the_same_message(tmp_path, native_dir, algorithm):
+    from dataclasses import replace
+
+    spec = _spec()
+    spec.sources = [replace(spec.sources[0], value=1e300, start=3.37)] + spec.sources[1:]   # overflows the beam
+    from orchestrator.observers import WatchdogSettings
+
+    (ek, rk, mk), (ep, rp, mp) = _failing(tmp_path, native_dir, spec, algorithm, 10.0,
+                                          watchdog=WatchdogSettings("off"))
+    assert "overflows" in mk and "fmi2DoStep" in mk
+    assert mk == mp
+    assert rk == rp
+    assert (ek["steps_done"], ek["t"], ek["error"]) == (ep["steps_done"], ep["t"], ep["error"])
+    assert 330 <= ek["steps_done"] <= 340
+
+
+def test_a_watchdog_stop_ends_the_kernel_run_at_the_same_step_with_the_same_message(tmp_path, native_dir):
+    from orchestrator.observers import WatchdogSettings
+
+    (ek, rk, mk), (ep, rp, mp) = _failing(tmp_path, native_dir, _spec(), "jacobi", 12.0,
+                                          watchdog=WatchdogSettings("stop", tolerance=1e-7))
+    assert "energy watchdog" in mk and mk == mp
+    assert rk == rp
+    assert (ek["steps_done"], ek["t"], ek["watchdog"]) == (ep["steps_done"], ep["t"], ep["watchdog"])
+
+
+@pytest.mark.parametrize("algorithm", ["jacobi", "gauss-seidel", "implicit"])
+def test_a_correction_the_kernel_hands_back_fails_as_on_the_python_path(tmp_path, native_dir, monkeypatch, algorithm):
+    """With a tolerance no correction meets, the kernel hands the step back after the corrections it makes
+    with the cached inverse; the Python path probes again and gives up: the same step, the same message."""
+    orig = master.make_algorithm
+
+    def strict(name, coupling):
+        alg = orig(name, coupling)
+        step, steps = alg.step, alg.steps
+
+        def tighten(t):
+            if t >= 0.5:          # from the second watchdog block on (the first is 50 steps)
+                alg.tol = 1e-30
+                if alg.kernel is not None:
+                    alg.kernel.plan.tol = 1e-30
+
+        def one(t, h):
+            tighten(t)
+            return step(t, h)
+
+        def block(ts, h):
+            tighten(ts[0])
+            return steps(ts, h)
+
+        alg.step, alg.steps = one, block
+        return alg
+
+    monkeypatch.setattr(master, "make_algorithm", strict)
+    (ek, rk, mk), (ep, rp, mp) = _failing(tmp_path, native_dir, _spec(), algorithm, 1.0)
+    assert ("not met" in mk or "not solved" in mk) and mk == mp
+    assert rk == rp and ek["steps_done"] == ep["steps_done"] == 50 and ek["stats"] == ep["stats"]
+
+
+def test_pythonfmu_units_take_the_python_path(tmp_path, reference_dir):
+    spec = _spec()
+    r = _run(spec, tmp_path / "ref", reference_dir, "jacobi", stop_time=0.05)
+    assert r[0].energy["stepper"].startswith("python: unit ") and "not a native unit" in r[0].energy["stepper"]

@@ -40,3 +40,18 @@ def test_layout_boundaries_format_as_repr():
 def test_non_finite_blocks_use_repr():
     x = np.array([[0.0, np.nan, np.inf, -np.inf, -0.0]])
     assert _format_rows(x) == b"0.0,nan,inf,-inf,0.0\n"
+
+
+def test_compiled_and_python_layout_fixups_agree(monkeypatch):
+    """The kernel's one-pass layout (fmus/native/kernel.c) and the Python fix-ups: the same bytes."""
+    from fmus.native.kernel import load_kernel
+
+    if load_kernel() is None:
+        pytest.skip("no compiled kernel: the Python fix-ups are the only path")
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal((3000, 7)) * 10.0 ** rng.integers(-9, 20, size=(3000, 7))
+    x[::7, 0] = rng.uniform(1e-5, 1e-4, size=len(x[::7]))
+    compiled = _format_rows(x)
+    monkeypatch.setattr(lifecycle, "_compiled_layout", lambda s: None)
+    assert compiled == _format_rows(x) == _reference(x)
+    assert _format_rows(x[:1, :1]) == _reference(x[:1, :1])
