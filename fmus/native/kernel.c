@@ -283,7 +283,7 @@ KP_EXPORT long kp_run(kp_plan *p, size_t row, size_t n, const double *t, double 
                       size_t src_stride)
 {
     const size_t nx = p ? p->nu + p->ny : 0;
-    size_t i, j, d;
+    size_t i, j = 0, d;
     if (!p || !p->X || !p->units || !t || !src || row >= p->rows || p->rows < 2) {
         if (p) p->code = KP_BAD_PLAN;
         return 0;
@@ -329,55 +329,110 @@ KP_EXPORT long kp_run(kp_plan *p, size_t row, size_t n, const double *t, double 
  * three places where orjson's shortest round-trip digits are laid out differently from repr's --
  * 1e-5 <= |x| < 1e-4 in fixed notation (0.0000D... -> D....e-05), a one-digit negative exponent
  * (e-7 -> e-07) and a positive exponent without its sign (e16 -> e+16). One pass; `out` holds at least
- * 2 n + 2 bytes. Returns the length written, or (size_t)-1 when `in` is not such a nested array.
+ * 2 n + 16 bytes. Returns the length written, or (size_t)-1 when `in` is not such a nested array.
  */
-static size_t emit_number(const char *tok, size_t len, char *out)
+/* At the start of a number: orjson's fixed notation of 1e-5 <= |x| < 1e-4, [-]0.0000D..., as repr's D....e-05.
+ * Returns the input bytes consumed (0: not that case); the output is written at out + *o. */
+static size_t e5_number(const char *in, size_t i, size_t end, char *out, size_t *o)
 {
-    size_t k = 0, o = 0, p;
-    if (len && tok[0] == '-') out[o++] = tok[k++];
-    if (len - k > 6 && memcmp(tok + k, "0.0000", 6) == 0 && tok[k + 6] >= '1' && tok[k + 6] <= '9') {
-        out[o++] = tok[k + 6];
-        if (len > k + 7) {
-            out[o++] = '.';
-            memcpy(out + o, tok + k + 7, len - k - 7);
-            o += len - k - 7;
-        }
-        memcpy(out + o, "e-05", 4);
-        return o + 4;
+    size_t k = i, j;
+    if (k < end && in[k] == '-') k++;
+    if (end - k < 7 || in[k] != '0' || in[k + 2] != '0' || memcmp(in + k, "0.0000", 6) != 0 || in[k + 6] < '1' || in[k + 6] > '9') return 0;
+    if (k > i) out[(*o)++] = '-';
+    out[(*o)++] = in[k + 6];
+    for (j = k + 7; j < end && in[j] != ',' && in[j] != ']'; j++) ;
+    if (j > k + 7) {
+        out[(*o)++] = '.';
+        memcpy(out + *o, in + k + 7, j - k - 7);
+        *o += j - k - 7;
     }
-    for (p = k; p < len; p++) {
-        char c = tok[p];
-        out[o++] = c;
-        if (c != 'e' || p + 1 >= len) continue;
-        if (tok[p + 1] == '-') {
-            out[o++] = '-';
-            p++;
-            if (len - p - 1 == 1) out[o++] = '0';   /* exactly one exponent digit follows */
-        } else if (tok[p + 1] >= '0' && tok[p + 1] <= '9') {
-            out[o++] = '+';
-        }
+    memcpy(out + *o, "e-05", 4);
+    *o += 4;
+    return j - i;
+}
+
+#define KP_ONES 0x0101010101010101ULL
+#define KP_HIGH 0x8080808080808080ULL
+
+/* Flags (the high bit of each byte) of the bytes of w equal to c; the lowest flag is the first such byte. */
+static unsigned long long bytes_equal(unsigned long long w, unsigned char c)
+{
+    unsigned long long t = w ^ (KP_ONES * c);
+    return (t - KP_ONES) & ~t & KP_HIGH;
+}
+
+/* The byte index of the lowest flag of m (m != 0). */
+static size_t first_flag(unsigned long long m)
+{
+#if defined(__GNUC__) || defined(__clang__)
+    return (size_t)__builtin_ctzll(m) >> 3;
+#else
+    size_t k = 0;
+    while (!(m & 0x80ULL)) {
+        m >>= 8;
+        k++;
     }
-    return o;
+    return k;
+#endif
+}
+
+static int little_endian(void)
+{
+    const unsigned int one = 1;
+    unsigned char first;
+    memcpy(&first, &one, 1);
+    return first == 1;
 }
 
 KP_EXPORT size_t kp_json_rows_to_csv(const char *in, size_t n, char *out)
 {
     size_t i = 2, end, o = 0;
+    const int swar = little_endian();
     if (!in || !out || n < 4 || in[0] != '[' || in[1] != '[' || in[n - 1] != ']' || in[n - 2] != ']')
         return (size_t)-1;
     end = n - 2;
+    i += e5_number(in, i, end, out, &o);
     while (i < end) {
-        size_t j = i;
-        while (j < end && in[j] != ',' && in[j] != ']') j++;
-        o += emit_number(in + i, j - i, out + o);
-        if (j >= end) break;
-        if (in[j] == ',') {
+        char c;
+        /* copy up to the next ',', 'e' or ']' eight bytes at a time (the bytes after it are rewritten) */
+        while (swar && i + 8 <= end) {
+            unsigned long long w, m;
+            memcpy(&w, in + i, 8);
+            memcpy(out + o, &w, 8);
+            m = bytes_equal(w, ',') | bytes_equal(w, 'e') | bytes_equal(w, ']');
+            if (m) {
+                size_t skip = first_flag(m);
+                i += skip;
+                o += skip;
+                break;
+            }
+            i += 8;
+            o += 8;
+        }
+        if (i >= end) break;
+        c = in[i];
+        if (c == ',') {
             out[o++] = ',';
-            i = j + 1;
-        } else {                                /* "],[": the next row */
-            if (j + 2 >= end || in[j + 1] != ',' || in[j + 2] != '[') return (size_t)-1;
+            i++;
+            i += e5_number(in, i, end, out, &o);
+        } else if (c == 'e') {
+            out[o++] = 'e';
+            i++;
+            if (i < end && in[i] == '-') {
+                out[o++] = '-';
+                i++;
+                if (i + 1 <= end && (i + 1 == end || in[i + 1] == ',' || in[i + 1] == ']')) out[o++] = '0';
+            } else if (i < end && in[i] >= '0' && in[i] <= '9') {
+                out[o++] = '+';
+            }
+        } else if (c == ']') {                  /* "],[": the next row */
+            if (i + 2 >= end || in[i + 1] != ',' || in[i + 2] != '[') return (size_t)-1;
             out[o++] = '\n';
-            i = j + 3;
+            i += 3;
+            i += e5_number(in, i, end, out, &o);
+        } else {
+            out[o++] = c;
+            i++;
         }
     }
     out[o++] = '\n';

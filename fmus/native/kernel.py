@@ -161,7 +161,7 @@ def csv_rows_from_json(s: bytes):
     lib = load_kernel()
     if lib is None:
         return None
-    need = 2 * len(s) + 2
+    need = 2 * len(s) + 16
     buf = _CSV["buf"]
     if buf is None or len(buf) < need:
         buf = _CSV["buf"] = ctypes.create_string_buffer(max(need, 1 << 16))
