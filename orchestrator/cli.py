@@ -220,10 +220,10 @@ def cmd_export_ssp(args) -> int:
 
 # --------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
-    import fmus.controller.design as D
-    from fmus.controller.design import DEFAULT_INPUT_WEIGHT, DEFAULT_ORDER
+    import fmus.controller.defaults as D
+    from fmus.controller.defaults import DEFAULT_INPUT_WEIGHT, DEFAULT_ORDER
 
-    from .lifecycle import DEFAULT_MAX_STEPS
+    from .defaults import DEFAULT_MAX_STEPS
 
     ap = argparse.ArgumentParser(prog=_prog(),
                                  description="Structure-preserving co-simulation and passive LQG control "
@@ -444,14 +444,18 @@ def console_main() -> None:
 
 
 def main(argv=None) -> int:
-    """Run one subcommand; every user mistake ends in one ``error:`` line and a non-zero exit code."""
+    """Run one subcommand; every user mistake ends in one ``error:`` line and a non-zero exit code.
+
+    ``--help`` and argument errors end in the parser, before numpy or scipy are imported (the
+    subcommands import what they need).
+    """
+    ap = build_parser()
+    args = ap.parse_args(argv)
     import numpy as np
 
     from .lifecycle import GridError, OutputBusy, OutputError
     from .system import ScenarioError
 
-    ap = build_parser()
-    args = ap.parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

@@ -50,7 +50,7 @@ __all__ = ["OutputError", "OutputBusy", "OutputWriteError", "GridError", "RunOut
 RUN_FILES = ("results.csv", "energy.json", "energy_history.csv", "theta_b.png", "energy.png", "fig4.png",
              "summary.json")
 #: Default limit on the number of macro steps of one run (``--max-steps``).
-DEFAULT_MAX_STEPS = 10 ** 8
+from .defaults import DEFAULT_MAX_STEPS  # noqa: E402
 #: Size energy.json is padded to while the run goes (room for the final status on a full disk).
 STATUS_RESERVE = 4096
 

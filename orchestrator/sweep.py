@@ -335,9 +335,9 @@ def _build_bytes(params_dict: dict, names, design: dict) -> dict:
         return {name: open(path, "rb").read() for name, (path, _) in res.items()}
 
 
-def build_plant_fmus(params_dict: dict, names) -> dict:
-    """Dask task: the true plant's unit FMUs (e.g. Beam, Object) as bytes."""
-    return _build_bytes(params_dict, names, {})
+def build_plant_fmus(params_dict: dict, names, backend: str = "pythonfmu") -> dict:
+    """Dask task: the true plant's unit FMUs (e.g. Beam, Object) of ``backend`` as bytes."""
+    return _build_bytes(params_dict, names, {"backend": backend})
 
 
 def build_controller_fmu(nominal_dict: dict, design: dict) -> dict:
@@ -451,7 +451,8 @@ def run_sample(sample: dict, scenario: tuple, nominal: dict, plant_fmus: dict | 
             if isinstance(plant_fmus, str):
                 raise RunFailed(f"building the plant FMUs failed: {plant_fmus}")
             paths = {}
-            tag = f"plant_{rec['plant_fingerprint']}"
+            backend = sample["design"].get("backend", "pythonfmu")
+            tag = f"plant_{rec['plant_fingerprint']}_{backend}"     # the worker holds each backend's units apart
             local = _local_fmus(tag, plant_fmus)
             if tag in _WORKER["plant_order"]:
                 _WORKER["plant_order"].remove(tag)
@@ -479,6 +480,7 @@ def run_sample(sample: dict, scenario: tuple, nominal: dict, plant_fmus: dict | 
                 cols = read_results(csv_path) if os.path.exists(csv_path) else {}
                 with open(os.path.join(out, "energy.json")) as f:
                     energy = json.load(f)
+                rec["backend"], rec["stepper"] = backend, energy.get("stepper")
                 if keep == "all" or (keep == "failures" and failure is not None):
                     series = open(csv_path).read() if os.path.exists(csv_path) else None
                 rec.update(cosim_metrics(cols, energy, obj, twin, failure))
@@ -826,10 +828,11 @@ def _submit(client, spec: SweepSpec, todo, cosim_idx, fmu_dir) -> dict:
         cosim = s.index in cosim_idx
         pf = None
         if cosim:
-            pkey = _blob_key(dict(nominal, **s.plant), src)
+            backend = s.design.get("backend", "pythonfmu")
+            pkey = _blob_key(dict(nominal, **s.plant), src) + ("" if backend == "pythonfmu" else f"_{backend}")
             if pkey not in plants:
                 plants[pkey] = _cached_or_submit(client, fmu_dir, f"plant_{pkey}", plant_names, build_plant_fmus,
-                                                 dict(nominal, **s.plant), plant_names)
+                                                 dict(nominal, **s.plant), plant_names, backend)
             pf = plants[pkey]
         sd = {"index": s.index, "key": s.key, "axes": s.axes, "design_label": s.design_label, "plant": s.plant,
               "design": s.design, "simulation": s.simulation, "design_key": dkey}
@@ -910,7 +913,8 @@ def _summary(spec, rows, complete, wall, workers, ran) -> dict:
             "over the last two quarters)", "headline": headline, "designs": by_design,
             "eigen_vs_cosim": {"checked": len(checked), "agree": agree},
             "nominal_plant_fingerprint": spec.nominal.fingerprint(), "sampling": spec.method, "seed": spec.seed,
-            "axes": [a.name for a in spec.axes], "wall_time_s": wall, "samples_run_now": ran, "workers": workers,
+            "axes": [a.name for a in spec.axes], "backend": spec.backend, "backend_reason": spec.backend_reason,
+            "wall_time_s": wall, "samples_run_now": ran, "workers": workers,
             "failures": [{"index": r["index"], "design": r.get("design"), "error": r.get("error")}
                          for r in rows if r.get("status") != "ok"][:50]}
 
@@ -1039,6 +1043,14 @@ def _figures(spec: SweepSpec, out: str, rows) -> list:
 
 
 # ========================================================================= CLI
+def _backends(spec: SweepSpec) -> str:
+    """The units' backends the samples run, for the sweep's header (``native units (default: ...)``)."""
+    used = sorted({s.design.get("backend", "pythonfmu") for s in spec.samples})
+    if used == [spec.backend]:
+        return f"{spec.backend} units ({spec.backend_reason})"
+    return "units: " + " and ".join(used) + " (set by the designs or an axis)"
+
+
 def sweep_cli(args) -> int:
     """``python -m orchestrator sweep``: exit 0 when every sample ran, 3 when some failed, 130 if interrupted."""
     spec = load_sweep(args.sweep)
@@ -1046,7 +1058,8 @@ def sweep_cli(args) -> int:
         raise SweepError("--workers", [f"--workers must be an integer >= 1; got {args.workers}"])
     out = args.out or os.path.join("results", spec.name)
     print(f"sweep {spec.name}: {len(spec.samples)} samples ({len(spec.designs)} design(s), axes "
-          f"{', '.join(a.name for a in spec.axes) or 'none'}; stability by {spec.metric}) -> {out}", file=sys.stderr)
+          f"{', '.join(a.name for a in spec.axes) or 'none'}; stability by {spec.metric}; {_backends(spec)}) -> {out}",
+          file=sys.stderr)
     try:
         s = run_sweep(spec, out, scheduler=args.scheduler, workers=args.workers, progress=not args.quiet)
     except SweepInterrupted as exc:

@@ -85,6 +85,21 @@ def _unknown_keys(p, where, table, allowed, what="key"):
               tuple(where.split(".")) + (key,) if where else (key,))
 
 
+#: the units' backends a sweep can run (``backend`` at the top of the file, in a design or as a design axis)
+BACKENDS = ("native", "pythonfmu")
+
+
+def default_backend() -> tuple:
+    """(backend, reason) of a sweep that does not choose: native units when a C compiler is there (they
+    build from the same model and run about ten times faster), else pythonfmu."""
+    import shutil
+
+    cc = os.environ.get("CC", "cc")
+    if shutil.which(cc):
+        return "native", f"default: C compiler {cc} found"
+    return "pythonfmu", f"default: no C compiler ({cc}) for the native units"
+
+
 def design_keys() -> dict:
     """Design (build) settings accepted by :func:`orchestrator.build.build_fmus`: name -> default.
 
@@ -161,6 +176,10 @@ class SweepSpec:
     seed: int
     simulation: dict
     samples: list = field(default_factory=list)
+    #: the units' backend of samples whose design does not set one ("native" or "pythonfmu")
+    backend: str = "pythonfmu"
+    #: why: "asked for" (the sweep's ``backend`` key) or the default's reason
+    backend_reason: str = ""
 
     @property
     def digest(self) -> str:
@@ -274,6 +293,9 @@ def _check_design(p, where, settings, dkeys, n_states, needle):
         if k == "order":
             if isinstance(v, bool) or not isinstance(v, int) or not (1 <= v < n_states):
                 p.add(w, f"must be an integer with 1 <= order < {n_states} (4N); got {v!r}", needle or f"{k} =")
+        elif k == "backend":
+            if v not in BACKENDS:
+                p.add(w, f"must be one of {', '.join(BACKENDS)}; got {v!r}", needle or f"{k} =")
         elif k == "passivity":
             if v not in ("check", "enforce"):
                 p.add(w, f"must be 'check' or 'enforce'; got {v!r}", needle or f"{k} =")
@@ -303,8 +325,8 @@ def parse_sweep(path: str, text: str) -> SweepSpec:
     except tomllib.TOMLDecodeError as exc:
         raise SweepError(path, [f"TOML syntax error: {exc}"]) from None
     p = _SweepProblems(text)
-    top = ("name", "description", "scenario", "metric", "keep", "check_subset", "simulation", "sampling", "axes",
-           "designs")
+    top = ("name", "description", "scenario", "metric", "keep", "check_subset", "backend", "simulation", "sampling",
+           "axes", "designs")
     _unknown_keys(p, "", data, top, "section or key")
     dkeys = design_keys()
     # ---- base scenario
@@ -345,6 +367,12 @@ def parse_sweep(path: str, text: str) -> SweepSpec:
     keep = data.get("keep", "none")
     if keep not in KEEP:
         p.add("keep", f"must be one of {', '.join(KEEP)}; got {keep!r}", "keep")
+    backend, backend_reason = default_backend()
+    if "backend" in data:
+        if data["backend"] not in BACKENDS:
+            p.add("backend", f"must be one of {', '.join(BACKENDS)}; got {data['backend']!r}", "backend")
+        else:
+            backend, backend_reason = data["backend"], "asked for"
     check_subset = data.get("check_subset", 4)
     if isinstance(check_subset, bool) or not isinstance(check_subset, int) or check_subset < 0:
         p.add("check_subset", f"must be an integer >= 0; got {check_subset!r}", "check_subset")
@@ -408,7 +436,7 @@ def parse_sweep(path: str, text: str) -> SweepSpec:
     if not isinstance(raw_designs, list):
         p.add("designs", "must be an array of tables [[designs]]", "designs")
         raw_designs = []
-    base_design = {}
+    base_design = {"backend": backend}
     if scenario is not None:
         for k in ("order", "state_weight", "input_weight", "passivity"):
             if k in scenario.build and k in dkeys:
@@ -436,7 +464,8 @@ def parse_sweep(path: str, text: str) -> SweepSpec:
     # ---- every plant the sweep will build must be valid (all problems now, not when a sample runs)
     spec = SweepSpec(str(data.get("name", os.path.splitext(os.path.basename(path))[0])),
                      str(data.get("description", "")), path, scenario, scen_text or "", nominal, axes, designs,
-                     metric, keep, check_subset, method, int(n_draws or 0), seed, simulation)
+                     metric, keep, check_subset, method, int(n_draws or 0), seed, simulation,
+                     backend=backend, backend_reason=backend_reason)
     if scenario is not None:
         for a in axes:
             for unit, u in scenario.units.items():

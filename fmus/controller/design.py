@@ -76,22 +76,10 @@ __all__ = [
     "slowest_visible_mode",
 ]
 
-#: Weight on the squared angular position at b, theta_b^2 (a physical, mesh-independent quantity).
-DEFAULT_THETA_WEIGHT = 100.0
-#: Weight on twice the stored energy, x^T Q x (mesh-independent; 0: see docs/design_report.md).
-DEFAULT_ENERGY_WEIGHT = 0.0
-#: Weight on the Euclidean norm of the design coordinates (depends on the mesh; kept for comparisons).
-DEFAULT_STATE_WEIGHT = 0.0
-DEFAULT_INPUT_WEIGHT = 0.1
-DEFAULT_ORDER = 4
-DEFAULT_HORIZON = 100.0
-DEFAULT_PASSIVITY = "enforce"
-DEFAULT_REDUCTION = "ecm"
-DEFAULT_SEED = 0
-#: The design's stated performance floor: theta_b tail ratio (closed / open) must not exceed this.
-TAIL_RATIO_FLOOR = 0.5
-#: Allowed step-response horizons [s] (the figures are sampled every 0.05 s).
-HORIZON_RANGE = (1.0, 1.0e4)
+from .defaults import (DEFAULT_ENERGY_WEIGHT, DEFAULT_HORIZON, DEFAULT_INPUT_WEIGHT,  # noqa: E402, F401
+                       DEFAULT_ORDER, DEFAULT_PASSIVITY, DEFAULT_REDUCTION, DEFAULT_SEED, DEFAULT_STATE_WEIGHT,
+                       DEFAULT_THETA_WEIGHT, HORIZON_RANGE, TAIL_RATIO_FLOOR)
+
 #: The weights of the design before issue 10 (Qt = I in design coordinates, Rt = 1e-3 I, passivity 'check').
 PREVIOUS_DEFAULT = {"theta_weight": 0.0, "energy_weight": 0.0, "state_weight": 1.0, "input_weight": 1e-3,
                     "passivity": "check"}

@@ -303,3 +303,59 @@ def test_robustness_headline(tmp_path):
     assert worst < 0
     assert all(r["stable_by"] == "eigen" for r in recs.values())
     assert os.path.exists(tmp_path / "rob" / "stability_map.png")
+
+
+@pytest.mark.parametrize("backend", ["native", "pythonfmu"])
+def test_sweep_runs_the_units_of_the_backend_it_asks_for(tmp_path, capsys, backend):
+    """``backend`` at the top of the sweep file: the FMUs built for the samples (and held by the workers)
+    are of that backend (their generationTool), the native ones stepped by the compiled kernel."""
+    import shutil
+    import zipfile
+
+    from fmpy import read_model_description
+
+    from orchestrator.cli import main
+
+    if backend == "native" and shutil.which(os.environ.get("CC", "cc")) is None:
+        pytest.skip("no C compiler for the native units")
+    text = SMALL.replace('keep = "all"', f'keep = "none"\nbackend = "{backend}"').replace(
+        "stop_time = 10.0", "stop_time = 2.0").replace("[0.5, 2.0]", "[0.5]")
+    text = text[:text.index("[[designs]]\nlabel = \"unenforced\"")]
+    path = _write(tmp_path / "b.toml", text)
+    spec = load_sweep(path)
+    assert spec.backend == backend and spec.backend_reason == "asked for"
+    assert {s.design["backend"] for s in spec.samples} == {backend}
+    out = str(tmp_path / "out")
+    assert main(["sweep", path, "--out", out, "--workers", "1", "--quiet"]) == 0
+    assert f"{backend} units (asked for)" in capsys.readouterr().err
+    fmus = [os.path.join(r, f) for r, _, fs in os.walk(os.path.join(out, "fmus")) for f in fs if f.endswith(".fmu")]
+    assert {os.path.basename(f) for f in fmus} == {"Beam.fmu", "Object.fmu", "Controller.fmu"}
+    for f in fmus:
+        tool = read_model_description(f).generationTool or ""
+        assert ("native backend" in tool) == (backend == "native"), (f, tool)
+        if backend == "native":
+            with zipfile.ZipFile(f) as z:
+                assert any(n.endswith("ph_unit.c") for n in z.namelist())
+    rec = next(iter(_records(out).values()))
+    assert rec["status"] == "ok" and rec["backend"] == backend
+    assert (rec["stepper"] == "kernel") == (backend == "native")
+    assert json.load(open(os.path.join(out, "sweep.json")))["backend"] == backend
+
+
+def test_sweep_backend_default_and_bad_values(tmp_path, monkeypatch):
+    from orchestrator.sweep_spec import default_backend
+
+    monkeypatch.setenv("CC", "no-such-compiler-here")
+    assert default_backend()[0] == "pythonfmu"
+    spec = parse_sweep(str(tmp_path / "d.toml"), SMALL)
+    assert spec.backend == "pythonfmu" and "no C compiler" in spec.backend_reason
+    monkeypatch.setenv("CC", "cc")
+    if default_backend()[0] == "native":
+        assert parse_sweep(str(tmp_path / "d.toml"), SMALL).samples[0].design["backend"] == "native"
+    bad = SMALL.replace('keep = "all"', 'keep = "all"\nbackend = "fortran"').replace(
+        'passivity = "enforce"', 'passivity = "enforce"\nbackend = "cobol"')
+    with pytest.raises(SweepError) as err:
+        parse_sweep(str(tmp_path / "e.toml"), bad)
+    text = "\n".join(err.value.problems)
+    assert "must be one of native, pythonfmu; got 'fortran'" in text and text.startswith("backend (line 5)")
+    assert "designs[1].backend (line" in text and "must be one of native, pythonfmu; got 'cobol'" in text
