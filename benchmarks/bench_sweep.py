@@ -2,7 +2,7 @@
 
 Run under the shared lock so that no two timings overlap::
 
-    flock /tmp/bench.lock python benchmarks/bench_sweep.py [--memory-samples 500]
+    flock /tmp/bench.lock python benchmarks/bench_sweep.py [--memory-samples 500] [--skip-backends]
 
 1. Throughput: the same 16-sample sweep (8 true plants x 2 controllers, 20 s co-simulations at
    h = 0.01, builds included) on a LocalCluster of 1 and of 2 worker processes; samples per minute
@@ -10,7 +10,10 @@ Run under the shared lock so that no two timings overlap::
 2. Scheduling overhead per sample: wall time x workers / samples minus the mean time a sample
    spends inside its task, on 1 worker (no competition for the cores), as a share of a 10 s sample
    (target < 5 %).
-3. Memory per worker over a long sweep of short samples (Monte Carlo: every sample a new true
+3. Native against pythonfmu units: the shipped robustness sweep (scenarios/robustness_mass_stiffness.toml,
+   162 samples) with ``backend = "native"`` and ``backend = "pythonfmu"`` on one LocalCluster of 2 workers,
+   builds included; samples per minute of each and their ratio (target >= 5).
+4. Memory per worker over a long sweep of short samples (Monte Carlo: every sample a new true
    plant, i.e. new Beam/Object FMUs to load): the worker's resident set size recorded after each
    sample; mean of the first and last tenth and the slope per 100 samples (target: flat).
 """
@@ -124,12 +127,53 @@ def memory(tmp, n):
               f"({slope2:+.1f} over the second half)")
 
 
+ROBUSTNESS = os.path.join(ROOT, "scenarios", "robustness_mass_stiffness.toml")
+
+
+def backends(tmp, workers=2):
+    """The shipped robustness sweep (162 samples: 81 true plants x 2 controllers, 60 s at h = 0.05, implicit),
+    builds included, with native and with pythonfmu units on the same LocalCluster; samples per minute of
+    each and the ratio (target >= 5)."""
+    with open(ROBUSTNESS) as f:
+        text = f.read()
+    out = {}
+    cluster, client = _cluster(workers)
+    try:
+        for backend in ("native", "pythonfmu"):   # warm the workers (imports, first FMU of each backend)
+            import re
+
+            warm = re.sub(r"values = \[[^\]]*\]", "values = [1.0]", text).replace("60.0", "1.0")
+            warm = warm.replace('metric = "cosim"', f'metric = "cosim"\nbackend = "{backend}"')
+            run_sweep(parse_sweep(ROBUSTNESS, warm), os.path.join(tmp, f"warm_{backend}"), client=client,
+                      progress=False)
+        for backend in ("native", "pythonfmu"):
+            spec = parse_sweep(ROBUSTNESS, text.replace('metric = "cosim"', f'metric = "cosim"\nbackend = "{backend}"'))
+            t0 = time.perf_counter()
+            s = run_sweep(spec, os.path.join(tmp, f"robust_{backend}"), client=client, progress=False)
+            wall = time.perf_counter() - t0
+            recs = list(_read_records(os.path.join(tmp, f"robust_{backend}", "records.jsonl")).values())
+            inside = float(np.mean([r["sample_wall_s"] for r in recs]))
+            steppers = sorted({str(r.get("stepper")) for r in recs})
+            out[backend] = len(recs) / wall * 60.0
+            print(f"  robustness sweep, {backend} units: {len(recs)} samples ({s['failed']} failed) in {wall:.1f} s "
+                  f"on {workers} workers = {out[backend]:.1f} samples/min (mean time inside a sample task "
+                  f"{inside:.2f} s; stepper {', '.join(steppers)})", flush=True)
+    finally:
+        client.close()
+        cluster.close()
+    print(f"robustness sweep: native / pythonfmu samples per minute = {out['native'] / out['pythonfmu']:.2f} "
+          "(target >= 5)")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--memory-samples", type=int, default=500)
     ap.add_argument("--skip-throughput", action="store_true")
+    ap.add_argument("--skip-backends", action="store_true", help="skip the robustness sweep native vs pythonfmu")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmp:
+        if not args.skip_backends:
+            backends(tmp)
         if not args.skip_throughput:
             throughput(tmp)
         if args.memory_samples:

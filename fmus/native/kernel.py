@@ -12,7 +12,7 @@ so no process ever loads a half-written library.
 :func:`load_kernel` returns the loaded library (ctypes) or None with a reason
 (:func:`unavailable_reason`) when there is no compiler or the compilation fails;
 the master then takes its Python path. ``TIMOSHENKO_PH_KERNEL=0`` switches the
-kernel off.
+kernel off; ``TIMOSHENKO_PH_KERNEL_CFLAGS`` adds compiler flags (the sanitizer test).
 """
 from __future__ import annotations
 
@@ -106,7 +106,9 @@ def _load():
     if shutil.which(cc) is None:
         return None, f"no C compiler ({cc})"
     headers = _headers()
-    flags = kernel_flags()
+    # extra flags (the sanitizer test builds the kernel with AddressSanitizer/UBSan): another cache entry
+    extra = os.environ.get("TIMOSHENKO_PH_KERNEL_CFLAGS", "").split()
+    flags = kernel_flags() + extra
     d = _cache_dir()
     path = d / f"kernel-{_key(cc, flags, headers)}.so"
     if not path.exists():
@@ -115,7 +117,7 @@ def _load():
             fd, tmp = tempfile.mkstemp(prefix=".kernel-", suffix=".so", dir=d)
             os.close(fd)
             try:
-                compile_kernel(tmp, cc)
+                compile_kernel(tmp, cc, extra)
                 os.replace(tmp, path)      # atomic: a concurrent first use loads one complete file or the other
             finally:
                 if os.path.exists(tmp):

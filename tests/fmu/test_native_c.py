@@ -106,6 +106,40 @@ def test_fused_step_under_address_and_undefined_behaviour_sanitizers(beam100_dir
     _check_under_sanitizers(beam100_dir, tmp_path, "Beam", 2000)
 
 
+def test_master_kernel_under_address_and_undefined_behaviour_sanitizers(native_dir, tmp_path, sanitizer_available):
+    """The block-stepping kernel (fmus/native/kernel.c) built with ASan + UBSan and loaded into a Python process
+    with the sanitizer runtimes preloaded: every algorithm with and without the clamp, an FMU error inside a
+    block and the CSV layout pass give the Python path's bytes, and the sanitizers report nothing."""
+    libs = []
+    for name in ("libasan.so", "libubsan.so"):
+        r = subprocess.run([CC, f"-print-file-name={name}"], capture_output=True, text=True)
+        path = r.stdout.strip()
+        if r.returncode != 0 or not os.path.isabs(path) or not os.path.exists(path):
+            pytest.skip(f"{CC} has no shared {name} to preload into Python")
+        libs.append(path)
+    env = dict(os.environ, LD_PRELOAD=":".join(libs), TIMOSHENKO_PH_CACHE=str(tmp_path / "cache"),
+               TIMOSHENKO_PH_KERNEL_CFLAGS="-O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined "
+                                           "-fno-sanitize-recover=undefined",
+               ASAN_OPTIONS="detect_leaks=0:abort_on_error=0", UBSAN_OPTIONS="print_stacktrace=1",
+               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, os.path.join(HERE, "probe_kernel.py"), native_dir], capture_output=True,
+                       text=True, cwd=ROOT, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "runtime error" not in r.stderr and "AddressSanitizer" not in r.stderr, r.stderr[-3000:]
+    assert list((tmp_path / "cache" / "kernel").glob("kernel-*.so")), "the sanitized kernel was not built"
+    res = json.loads([line for line in r.stdout.splitlines() if line.startswith("RESULT ")][-1][7:])
+    assert "error" not in res, res
+    assert all(res.values()), res
+
+
+def test_kernel_compiles_warning_free_c99_pedantic(tmp_path):
+    from fmus.native.kernel import KERNEL_SOURCE, kernel_flags
+
+    code, err = _compile([*kernel_flags(), "-Werror", "-I", str(fmi_headers_dir()), "-o", str(tmp_path / "k.so"),
+                          str(KERNEL_SOURCE)])
+    assert code == 0 and not err.strip(), err
+
+
 def test_driver_runs_optimised(native_dir, tmp_path):
     exe, code, err = _driver(native_dir, tmp_path, "BeamClamped", ["-O2"])
     assert code == 0, err
