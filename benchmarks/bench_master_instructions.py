@@ -9,8 +9,9 @@ under valgrind's callgrind for two lengths and prints
 
 per algorithm, so start-up (imports, extraction, instantiation) cancels. With
 ``--parts`` it also splits the jacobi step of the full system by switching the
-observers on one at a time (the algorithm alone, + the step buffer, + the recorder,
-+ the energy monitor with its watchdog). With ``--rev REV`` the same is measured
+observers on one at a time (the compiled kernel alone, + the step buffer, + the recorder,
++ the energy monitor with its watchdog). ``run`` cases are ``run_system`` as users run it (the
+compiled block-stepping kernel), ``python`` the same with ``kernel=False`` (the Python path). With ``--rev REV`` the same is measured
 for the sources of a git revision (a temporary worktree), on the same FMUs, for an
 A/B comparison in one run.
 
@@ -36,15 +37,14 @@ system, alg, part = case.split(":")
 spec = load_scenario(os.path.join(sys.argv[4], "scenarios", "closed_loop_step.toml"))
 spec = to_clamped(spec) if system == "clamped" else spec
 paths = {n: os.path.join(fmu_dir, u.fmu) for n, u in spec.units.items()}
-if part == "run":
+if part in ("run", "python"):
     from orchestrator.master import run_system
     run_system(spec, tempfile.mkdtemp(), algorithm=alg, stop_time=steps * 0.01, step_size=0.01, progress=False,
-               paths=paths)
+               paths=paths, **({} if part == "run" else {"kernel": False}))
     sys.exit(0)
 from orchestrator.algorithms import Coupling, make_algorithm
 from orchestrator.fmu import FmuUnit
 from orchestrator.lifecycle import CsvWriter, TimeGrid
-from orchestrator.master import _fixed_steps
 from orchestrator.observers import HISTORY_COLUMNS, EnergyMonitor, Recorder, StepBuffer, WatchdogSettings
 from orchestrator.system import Port
 units = {n: FmuUnit(paths[n], n) for n in spec.units}
@@ -61,9 +61,25 @@ hist = CsvWriter(os.path.join(out, "energy_history.csv"), HISTORY_COLUMNS)
 mon = EnergyMonitor(coupling, units, history=hist, watchdog=WatchdogSettings("stop"))
 obs = {"algorithm": None, "buffer": [], "recorder": [rec], "monitor": [rec, mon]}[part]
 buf = StepBuffer(coupling, obs, block=500) if obs is not None else None
-for k, (h, t1, U, Y0, Y1, last) in enumerate(_fixed_steps(a, grid)):
+try:
+    from orchestrator.kernel import attach_kernel
+    attach_kernel(a)                   # the compiled kernel's blocks, as run_system takes them
+except ImportError:                    # a revision without the kernel: its Python steps
+    from orchestrator.master import _fixed_steps
+    for k, (h, t1, U, Y0, Y1, last) in enumerate(_fixed_steps(a, grid)):
+        if buf is not None:
+            buf.step_complete(k, t1, h, U, Y0, Y1, last)
+    grid.steps = 0
+k = 0
+while k < grid.steps:
+    n = min(buf.room() if buf is not None else 500, grid.steps - k)
+    pts = grid.points(k, k + n)
+    done, err = a.steps(pts[:-1], 0.01)
+    if err is not None:
+        raise err
     if buf is not None:
-        buf.step_complete(k, t1, h, U, Y0, Y1, last)
+        buf.steps_complete(k, pts[1:], 0.01, a._row, k + n == grid.steps)
+    k += n
 if buf is not None:
     buf.flush()
 rec.close()
@@ -71,6 +87,31 @@ hist.close()
 for u in units.values():
     u.close()
 """
+
+
+_ECOS = r"""
+import sys
+from ecospy import EcosSimulation
+sim = EcosSimulation(step_size=0.01, ssp_path=sys.argv[1])
+sim.init()
+sim.step(int(sys.argv[2]))
+sim.terminate()
+sim.free()
+"""
+
+
+def ecos_instructions(ssp, steps):
+    """Instructions callgrind counts for ecos (ecospy) taking ``steps`` fixed steps of the SSP (all threads)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        script = os.path.join(tmp, "run_ecos.py")
+        with open(script, "w") as f:
+            f.write(_ECOS)
+        r = subprocess.run(["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", sys.executable,
+                            script, ssp, str(steps)], capture_output=True, text=True, cwd=tmp)
+    for line in r.stderr.splitlines():
+        if "Collected :" in line:
+            return int(line.split()[-1].replace(",", ""))
+    raise RuntimeError(f"callgrind run of ecos failed (exit {r.returncode}): {r.stderr[-800:]}")
 
 
 def instructions(tree, fmu_dir, case, steps):
@@ -120,14 +161,40 @@ def main(argv=None):
                        capture_output=True)
         trees.append((args.rev, worktree))
     try:
-        cases = [f"{s}:{a}:run" for s in ("full", "clamped") for a in ("jacobi", "implicit")]
+        cases = [f"{s}:{a}:run" for s in ("full", "clamped") for a in ("jacobi", "gauss-seidel", "implicit")]
+        cases += ["full:jacobi:python", "clamped:jacobi:python"]
         print(f"instructions per macro step (callgrind, ({args.long} - {args.short}) steps), native units, "
               "closed-loop scenario (clamped: the constraint-free system of the SSP)")
         print(f"   {'case':28s}" + "".join(f"{name:>14s}" for name, _ in trees))
+        got = {}
         for case in cases:
             row = [per_step(tree, fmu_dir, case, args.short, args.long) for _, tree in trees]
+            got[case] = row[0]
             extra = f"   ratio {row[0] / row[1]:.2f}" if len(row) == 2 else ""
-            print(f"   {case:28s}" + "".join(f"{v / 1e3:12.1f} k" for v in row) + extra)
+            print(f"   {case:28s}" + "".join(f"{v / 1e3:12.1f} k" for v in row) + extra, flush=True)
+        print("   (run: run_system with the scenario's recording, the compiled kernel; python: the same, "
+              "Python path)")
+        sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+        from bench_native import ecos_missing
+
+        why = ecos_missing()
+        if why is None:
+            from orchestrator.ssp import export_ssp, to_clamped
+            from orchestrator.system import load_scenario
+
+            clamped = to_clamped(load_scenario(os.path.join(ROOT, "scenarios", "closed_loop_step.toml")))
+            ssp = export_ssp(clamped, {n: os.path.join(fmu_dir, u.fmu) for n, u in clamped.units.items()},
+                             os.path.join(tempfile.mkdtemp(prefix="bench_ecos_"), "closed_loop.ssp"))
+            ec = (ecos_instructions(ssp, args.long) - ecos_instructions(ssp, args.short)) / (args.long - args.short)
+            print(f"   ecos (ecospy), clamped system, no observer    {ec / 1e3:12.1f} k   ours / ecos "
+                  f"{got['clamped:jacobi:run'] / ec:.2f} (run_system with recording)")
+        else:
+            print(f"   ecos: skipped ({why})")
+        print(f"   targets: full:jacobi:run {got['full:jacobi:run'] / 1e3:.1f} k <= 45 k (2 x the C floor 21.3 k); "
+              f"clamped:jacobi:run {got['clamped:jacobi:run'] / 1e3:.1f} k < ecos 37.4 k; implicit / jacobi "
+              f"{got['full:implicit:run'] / got['full:jacobi:run']:.2f} (full), "
+              f"{got['clamped:implicit:run'] / got['clamped:jacobi:run']:.2f} (clamped) <= 2; "
+              f"kernel / Python path {got['full:jacobi:run'] / got['full:jacobi:python']:.3f} (full)")
         if args.parts:
             print("   full:jacobi split (this tree): cumulative, observers switched on one at a time")
             prev = 0.0

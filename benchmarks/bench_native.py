@@ -13,10 +13,12 @@ processes counts as little as possible):
    recording and with recording every 100th step (jacobi recording every step
    also with the reference row formatter, ``repr`` of each number), and, on the constraint-free
    system exported as SSP (BeamClamped + Object + Controller), our jacobi
-   against libcosim's fixed-step algorithm on the same native FMUs (libcosim in
+   against libcosim's fixed-step algorithm and ecos (ecospy, when installed with the OS's libtbb12) on
+   the same native FMUs (libcosim and ecos in
    a child process, as it runs by default and with its worker threads confined
    to one CPU; ours also on one CPU); targets: jacobi <= 30 us per macro step,
-   implicit <= 2x jacobi, our jacobi faster than libcosim;
+   implicit <= 2x jacobi, our jacobi faster than libcosim and ecos (``run_system`` takes the compiled
+   block-stepping kernel, orchestrator/kernel.py);
 3. the size of each FMU (target < 100 KB for the native ones).
 
 Times are CPU time of this process (``time.process_time``: libcosim's worker
@@ -231,6 +233,16 @@ def closed_loop(args):
           f"its worker threads on one CPU {lc1 * 1e6:.1f} (wall {lc1_wall * 1e6:.1f})")
     print(f"   ours / libcosim = {jc[1][0] / lc:.2f} (recording every step), {jc[100][0] / lc:.2f} (every 100th), "
           f"CPU time (target < 1); both on one CPU: {jc1[0] / lc1:.2f} (every 100th)")
+    why = ecos_missing()
+    if why is not None:
+        print(f"   ecos: skipped ({why})")
+    else:
+        ec, ec_wall = _ecos(ssp, steps, h, args.repeat, None)
+        ec1, ec1_wall = _ecos(ssp, steps, h, args.repeat, cpu0)
+        print(f"   ecos fixed-step (ecospy, no observer)  {ec * 1e6:7.1f} us/step CPU (wall {ec_wall * 1e6:6.1f}); "
+              f"on one CPU {ec1 * 1e6:.1f} (wall {ec1_wall * 1e6:.1f})")
+        print(f"   ours / ecos = {jc[1][0] / ec:.2f} (recording every step), {jc[100][0] / ec:.2f} (every 100th), "
+              f"CPU time (target < 1); both on one CPU: {jc1[0] / ec1:.2f} (every 100th)")
 
 
 def _bare(spec, paths, algorithm, steps, h, repeat):
@@ -279,6 +291,48 @@ for _ in range(repeat):
     del ex
 print(*min(out))
 """
+
+
+_ECOS = """
+import sys, time
+from ecospy import EcosSimulation
+ssp, steps, h, repeat = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+out = []
+for _ in range(repeat):
+    sim = EcosSimulation(step_size=h, ssp_path=ssp)
+    sim.init()
+    t0, c0 = time.perf_counter(), time.process_time()
+    sim.step(steps)
+    out.append(((time.process_time() - c0) / steps, (time.perf_counter() - t0) / steps))
+    sim.terminate()
+    sim.free()
+print(*min(out))
+"""
+
+
+def ecos_missing() -> str | None:
+    """Why ecos (ecospy, C++) cannot run here, or None. It needs ``pip install ecospy`` and the OS's
+    libtbb.so.12 (``apt-get install libtbb12``), which its wheel does not ship."""
+    import subprocess
+
+    r = subprocess.run([sys.executable, "-c", "import ecospy"], capture_output=True, text=True)
+    if r.returncode == 0:
+        return None
+    last = (r.stderr.strip().splitlines() or ["?"])[-1]
+    if "libtbb" in r.stderr:
+        return f"ecospy needs libtbb.so.12 from the OS (apt-get install libtbb12): {last}"
+    return f"ecospy is not importable (pip install ecospy): {last}"
+
+
+def _ecos(ssp, steps, h, repeat, cpu):
+    """(CPU s, wall s) per macro step of ecos (ecospy) on ``ssp`` in a child process, best of ``repeat``."""
+    import subprocess
+
+    pre = (lambda: os.sched_setaffinity(0, {cpu})) if cpu is not None else None
+    r = subprocess.run([sys.executable, "-c", _ECOS, ssp, str(steps), repr(h), str(repeat)], capture_output=True,
+                       text=True, preexec_fn=pre, check=True)
+    cpu_s, wall_s = map(float, r.stdout.split()[-2:])
+    return cpu_s, wall_s
 
 
 def _libcosim(ssp, steps, h, repeat, cpu):
