@@ -473,20 +473,29 @@ class CouplingAlgorithm:
                              f"{max(abs(m) for m in miss):.3e}")
 
 
+def single_terms(M):
+    """Per row of M: (column, value) of its one nonzero, (-1, 0.0) for a zero row; None if a row has more."""
+    cols, vals = np.full(M.shape[0], -1, dtype=np.int64), np.zeros(M.shape[0])
+    for i in range(M.shape[0]):
+        nz = np.flatnonzero(M[i])
+        if len(nz) > 1:
+            return None
+        if len(nz):
+            cols[i], vals[i] = nz[0], M[i, nz[0]]
+    return cols, vals
+
+
 def _row_terms(mats):
     """(ru, c0, o0, c1, o1) of the residual matrices (mask, Y0 matrix, Y1 matrix) when every row of the two
     matrices has at most one nonzero (index 0 and factor 0.0 where it has none), else None."""
     ru, A0, A1 = mats
     out = [np.asarray(ru, dtype=float).copy()]
     for A in (A0, A1):
-        idx, fac = np.zeros(A.shape[0], dtype=np.int64), np.zeros(A.shape[0])
-        for i in range(A.shape[0]):
-            nz = np.flatnonzero(A[i])
-            if len(nz) > 1:
-                return None
-            if len(nz):
-                idx[i], fac[i] = nz[0], A[i, nz[0]]
-        out += [fac, idx]
+        terms = single_terms(A)
+        if terms is None:
+            return None
+        idx, fac = terms
+        out += [fac, np.maximum(idx, 0)]
     return tuple(out)
 
 

@@ -29,6 +29,7 @@ from ctypes import POINTER, c_double, c_long, c_size_t, c_ubyte, c_void_p
 
 import numpy as np
 
+from .algorithms import single_terms as _single_terms
 from .fmu import _STATUS, FmuCallError
 
 __all__ = ["BlockStepper", "kernel_reason", "attach_kernel"]
@@ -36,18 +37,6 @@ __all__ = ["BlockStepper", "kernel_reason", "attach_kernel"]
 
 def _ptr(a, ctype):
     return a.ctypes.data_as(POINTER(ctype))
-
-
-def _single_terms(M):
-    """Per row of M: (column, value) of its one nonzero, (-1, 0.0) for a zero row; None if a row has more."""
-    cols, vals = np.full(M.shape[0], -1, dtype=np.int64), np.zeros(M.shape[0])
-    for i in range(M.shape[0]):
-        nz = np.flatnonzero(M[i])
-        if len(nz) > 1:
-            return None
-        if len(nz):
-            cols[i], vals[i] = nz[0], M[i, nz[0]]
-    return cols, vals
 
 
 def kernel_reason(alg) -> str | None:
