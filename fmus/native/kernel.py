@@ -22,6 +22,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import threading
 from ctypes import POINTER, c_double, c_int, c_long, c_size_t, c_ubyte, c_uint, c_void_p
 from pathlib import Path
 
@@ -154,7 +155,8 @@ def unavailable_reason() -> str | None:
     return _STATE["reason"]
 
 
-_CSV = {"buf": None}
+#: the output buffer of csv_rows_from_json, one per thread (ctypes releases the GIL during the call)
+_CSV = threading.local()
 
 
 def csv_rows_from_json(s: bytes):
@@ -164,9 +166,9 @@ def csv_rows_from_json(s: bytes):
     if lib is None:
         return None
     need = 2 * len(s) + 16
-    buf = _CSV["buf"]
+    buf = getattr(_CSV, "buf", None)
     if buf is None or len(buf) < need:
-        buf = _CSV["buf"] = ctypes.create_string_buffer(max(need, 1 << 16))
+        buf = _CSV.buf = ctypes.create_string_buffer(max(need, 1 << 16))
     n = lib.kp_json_rows_to_csv(s, len(s), ctypes.addressof(buf))
     if n == ctypes.c_size_t(-1).value:
         return None
