@@ -494,15 +494,10 @@ def native_fmu_from_pythonfmu(py_fmu: str, dest: str, cc: str | None = None) -> 
         (src / "unit_data.c").write_text(data_c)
         bindir = stage / "binaries" / "linux64"
         bindir.mkdir(parents=True)
+        runtime_obj = _runtime_object(cc, src, kind)
         cmd = [cc, *compile_flags(), "-I", str(src), "-o", str(bindir / f"{ident}.so"),
-               str(src / "ph_unit.c"), str(src / "unit_data.c"), "-lm", "-s"]
-        try:
-            r = subprocess.run(cmd, capture_output=True, text=True)
-        except OSError as exc:
-            raise NativeBuildError(f"{kind}: the C compiler {cc!r} could not be run ({exc.strerror}); a C99 compiler "
-                                   "is needed for the native backend (set CC)") from None
-        if r.returncode != 0 or r.stderr.strip():
-            raise NativeBuildError(f"{kind}: compiling the native unit failed or warned ({' '.join(cmd)}):\n{r.stderr}")
+               runtime_obj or str(src / "ph_unit.c"), str(src / "unit_data.c"), "-lm", "-s"]
+        _run_compiler(cmd, cc, kind)
         (stage / "modelDescription.xml").write_bytes(_native_model_description(root, guid))
         doc = stage / "documentation"
         doc.mkdir()
@@ -523,6 +518,54 @@ def native_fmu_from_pythonfmu(py_fmu: str, dest: str, cc: str | None = None) -> 
                     z.write(p, p.relative_to(stage).as_posix())
         os.replace(tmp_dest, dest)
     return str(dest)
+
+
+def _run_compiler(cmd, cc, kind) -> None:
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True)
+    except OSError as exc:
+        raise NativeBuildError(f"{kind}: the C compiler {cc!r} could not be run ({exc.strerror}); a C99 compiler "
+                               "is needed for the native backend (set CC)") from None
+    if r.returncode != 0 or r.stderr.strip():
+        raise NativeBuildError(f"{kind}: compiling the native unit failed or warned ({' '.join(cmd)}):\n{r.stderr}")
+
+
+def _runtime_object(cc: str, src: Path, kind: str) -> str | None:
+    """ph_unit.c compiled once (an object file in the user cache, named by the SHA-256 of the runtime, the
+    FMI headers, the compiler and the flags) and linked into every unit: the runtime is the same file for
+    every unit, and compiling it is almost all of a native build (a sweep builds one per true plant).
+    The compiler compiles the two files separately in any case, so the binary is the same. None when the
+    cache cannot be written (the runtime is then compiled with the unit, as before)."""
+    flags = [f for f in compile_flags() if f != "-shared"] + ["-c"]
+    h = hashlib.sha256()
+    for f in RUNTIME_SOURCES:
+        h.update((src / f).read_bytes())
+    for f in FMI_HEADERS:
+        h.update((src / f).read_bytes())
+    try:
+        h.update(subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.encode())
+    except OSError:
+        return None
+    h.update(" ".join([shutil.which(cc) or cc, *flags]).encode())
+    base = os.environ.get("TIMOSHENKO_PH_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "timoshenko-ph")
+    d = Path(base) / "runtime"
+    obj = d / f"ph_unit-{h.hexdigest()[:20]}.o"
+    if obj.exists():
+        return str(obj)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".ph_unit-", suffix=".o", dir=d)
+        os.close(fd)
+    except OSError:
+        return None
+    try:
+        _run_compiler([cc, *flags, "-I", str(src), "-o", tmp, str(src / "ph_unit.c")], cc, kind)
+        os.replace(tmp, obj)       # atomic: concurrent builds (sweep workers) load one complete file
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return str(obj)
 
 
 def _native_digest(py_fmu: str, cc: str) -> str:
