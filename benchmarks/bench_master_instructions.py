@@ -141,6 +141,8 @@ def main(argv=None):
     ap.add_argument("--parts", action="store_true", help="split the jacobi step of the full system by observer")
     ap.add_argument("--short", type=int, default=500, help="steps of the short run (default 500)")
     ap.add_argument("--long", type=int, default=3000, help="steps of the long run (default 3000)")
+    ap.add_argument("--cases", default=None, help="comma-separated cases to measure (default: all), e.g. "
+                    "full:jacobi:run,clamped:jacobi:run")
     args = ap.parse_args(argv)
     if shutil.which("valgrind") is None:
         print("valgrind is needed (apt install valgrind)", file=sys.stderr)
@@ -163,6 +165,8 @@ def main(argv=None):
     try:
         cases = [f"{s}:{a}:run" for s in ("full", "clamped") for a in ("jacobi", "gauss-seidel", "implicit")]
         cases += ["full:jacobi:python", "clamped:jacobi:python"]
+        if args.cases:
+            cases = [c for c in args.cases.split(",") if c]
         print(f"instructions per macro step (callgrind, ({args.long} - {args.short}) steps), native units, "
               "closed-loop scenario (clamped: the constraint-free system of the SSP)")
         print(f"   {'case':28s}" + "".join(f"{name:>14s}" for name, _ in trees))
@@ -186,15 +190,19 @@ def main(argv=None):
             ssp = export_ssp(clamped, {n: os.path.join(fmu_dir, u.fmu) for n, u in clamped.units.items()},
                              os.path.join(tempfile.mkdtemp(prefix="bench_ecos_"), "closed_loop.ssp"))
             ec = (ecos_instructions(ssp, args.long) - ecos_instructions(ssp, args.short)) / (args.long - args.short)
-            print(f"   ecos (ecospy), clamped system, no observer    {ec / 1e3:12.1f} k   ours / ecos "
-                  f"{got['clamped:jacobi:run'] / ec:.2f} (run_system with recording)")
+            mine = got.get("clamped:jacobi:run")
+            print(f"   ecos (ecospy), clamped system, no observer    {ec / 1e3:12.1f} k"
+                  + (f"   ours / ecos {mine / ec:.2f} (run_system with recording)" if mine else ""))
         else:
             print(f"   ecos: skipped ({why})")
-        print(f"   targets: full:jacobi:run {got['full:jacobi:run'] / 1e3:.1f} k <= 45 k (2 x the C floor 21.3 k); "
-              f"clamped:jacobi:run {got['clamped:jacobi:run'] / 1e3:.1f} k < ecos 37.4 k; implicit / jacobi "
-              f"{got['full:implicit:run'] / got['full:jacobi:run']:.2f} (full), "
-              f"{got['clamped:implicit:run'] / got['clamped:jacobi:run']:.2f} (clamped) <= 2; "
-              f"kernel / Python path {got['full:jacobi:run'] / got['full:jacobi:python']:.3f} (full)")
+        need = ("full:jacobi:run", "clamped:jacobi:run", "full:implicit:run", "clamped:implicit:run",
+                "full:jacobi:python")
+        if all(k in got for k in need):
+            print(f"   targets: full:jacobi:run {got['full:jacobi:run'] / 1e3:.1f} k <= 45 k (2 x the C floor 21.3 k); "
+                  f"clamped:jacobi:run {got['clamped:jacobi:run'] / 1e3:.1f} k < ecos 37.4 k; implicit / jacobi "
+                  f"{got['full:implicit:run'] / got['full:jacobi:run']:.2f} (full), "
+                  f"{got['clamped:implicit:run'] / got['clamped:jacobi:run']:.2f} (clamped) <= 2; "
+                  f"kernel / Python path {got['full:jacobi:run'] / got['full:jacobi:python']:.3f} (full)")
         if args.parts:
             print("   full:jacobi split (this tree): cumulative, observers switched on one at a time")
             prev = 0.0
