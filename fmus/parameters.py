@@ -30,6 +30,8 @@ PARAMETER_INFO = {
     "k2": ("N.m/rad", "object rotational spring constant", False),
     "r1": ("N.s/m", "object translational damping", True),
     "r2": ("N.m.s/rad", "object rotational damping", True),
+    "tau_kv": ("s", "Kelvin-Voigt retardation time of the beam (strain-rate damping: shear force K*(strain + "
+                    "tau_kv*strain rate), moment EI*(curvature + tau_kv*curvature rate); 0: undamped beam)", True),
 }
 
 
@@ -82,6 +84,8 @@ class PlantParameters:
         rotational [N m/rad] springs; all > 0.
     r1, r2 : float
         Object translational and rotational damping; >= 0.
+    tau_kv : float
+        Kelvin-Voigt retardation time of the beam material [s], >= 0 (0: the paper's lossless beam).
     N : int
         Number of beam elements, >= 1.
     actuators : tuple of (float, float)
@@ -100,6 +104,7 @@ class PlantParameters:
     k2: float = 1.0
     r1: float = 0.05
     r2: float = 0.05
+    tau_kv: float = 0.0
     N: int = 10
     actuators: tuple = field(default=None)
 
@@ -123,7 +128,7 @@ class PlantParameters:
         return self.L / self.N
 
     def physical(self) -> dict:
-        """The eleven physical constants as a dict name -> float."""
+        """The physical constants (:data:`PARAMETER_INFO`) as a dict name -> float."""
         return {name: float(getattr(self, name)) for name in PARAMETER_INFO}
 
     def to_dict(self) -> dict:

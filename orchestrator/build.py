@@ -99,7 +99,8 @@ def _source_hash() -> str:
 
 #: The design keywords of :func:`build_fmus` and their defaults (the scenario [build] keys of the same names).
 DESIGN_DEFAULTS = {"state_weight": 0.0, "input_weight": 0.1, "theta_weight": 100.0, "energy_weight": 0.0,
-                   "passivity": "enforce", "reduction": "ecm", "seed": 0, "allow_failed_checks": False}
+                   "passivity": "enforce", "reduction": "ecm", "seed": 0, "allow_failed_checks": False,
+                   "synthesis": "paper", "observer_scale": 0.03, "static_gain": 0.0}
 
 
 def design_settings(table: dict) -> dict:
@@ -112,7 +113,8 @@ def design_settings(table: dict) -> dict:
 
 
 def _design_controller(params, order, state_weight, input_weight, passivity, theta_weight=100.0,
-                       energy_weight=0.0, reduction="ecm", seed=0, allow_failed_checks=False):
+                       energy_weight=0.0, reduction="ecm", seed=0, allow_failed_checks=False, synthesis="paper",
+                       observer_scale=0.03, static_gain=None):
     """Design the controller for ``params``; refuse (BuildError) one that fails its checks unless allowed."""
     import warnings
 
@@ -122,7 +124,8 @@ def _design_controller(params, order, state_weight, input_weight, passivity, the
     try:
         report, d, _ = design_report(params, order, state_weight, input_weight, passivity, 100.0,
                                      theta_weight=theta_weight, energy_weight=energy_weight, reduction=reduction,
-                                     seed=seed)
+                                     seed=seed, synthesis=synthesis, observer_scale=observer_scale,
+                                     static_gain=static_gain or None, margins=False)
     except ValueError as exc:
         raise BuildError(f"controller design failed: {exc}") from exc
     if report["failed_checks"]:
@@ -230,15 +233,16 @@ def build_fmus(params: PlantParameters | None = None, order: int = 4, out: str =
                state_weight: float = 0.0, input_weight: float = 0.1, theta_weight: float = 100.0,
                energy_weight: float = 0.0, passivity: str = "enforce", reduction: str = "ecm", seed: int = 0,
                allow_failed_checks: bool = False, force: bool = False, names=None, log=None,
-               backend: str = "pythonfmu") -> dict:
+               backend: str = "pythonfmu", synthesis: str = "paper", observer_scale: float = 0.03,
+               static_gain: float | None = None) -> dict:
     """Build (or reuse) the FMUs for ``params``.
 
     ``backend="native"`` writes the same units as compiled C (:mod:`fmus.native.generate`), derived from
     the pythonfmu FMUs built for the same settings in ``out/.pythonfmu``.
 
     The design keywords (``order, state_weight, input_weight, theta_weight, energy_weight,
-    passivity, reduction, seed, allow_failed_checks``) are those of ``python -m orchestrator
-    design``; all of them enter the build-input hash of Controller.fmu. A design that fails
+    passivity, reduction, seed, allow_failed_checks, synthesis, observer_scale, static_gain``; a
+    ``static_gain`` of None or 0 means tuned) are those of ``python -m orchestrator design``; all of them enter the build-input hash of Controller.fmu. A design that fails
     its checks (not certified passive, not stabilising the full plant, tail ratio above the
     floor) raises :class:`BuildError` unless ``allow_failed_checks`` (then a warning).
 
@@ -265,7 +269,8 @@ def build_fmus(params: PlantParameters | None = None, order: int = 4, out: str =
         reference = build_fmus(params, order, str(Path(out) / ".pythonfmu"), state_weight=state_weight,
                                input_weight=input_weight, theta_weight=theta_weight, energy_weight=energy_weight,
                                passivity=passivity, reduction=reduction, seed=seed,
-                               allow_failed_checks=allow_failed_checks, force=force, names=names, log=log)
+                               allow_failed_checks=allow_failed_checks, force=force, names=names, log=log,
+                               synthesis=synthesis, observer_scale=observer_scale, static_gain=static_gain)
         try:
             results = build_native_fmus(reference, out, force=force)
         except NativeBuildError as exc:
@@ -286,6 +291,8 @@ def build_fmus(params: PlantParameters | None = None, order: int = 4, out: str =
     design = {"order": order, "state_weight": state_weight, "input_weight": input_weight,
               "theta_weight": theta_weight, "energy_weight": energy_weight, "passivity": passivity,
               "reduction": reduction, "seed": seed, "allow_failed_checks": bool(allow_failed_checks)}
+    if synthesis != "paper":      # keys only when used, so the default build hashes stay as they were
+        design.update(synthesis=synthesis, observer_scale=observer_scale, static_gain=static_gain or None)
     controller = None
     results = {}
     for name in names:
@@ -301,7 +308,8 @@ def build_fmus(params: PlantParameters | None = None, order: int = 4, out: str =
         if name == "Controller":
             if controller is None:
                 controller = _design_controller(params, order, state_weight, input_weight, passivity,
-                                                theta_weight, energy_weight, reduction, seed, allow_failed_checks)
+                                                theta_weight, energy_weight, reduction, seed, allow_failed_checks,
+                                                synthesis, observer_scale, static_gain)
             info["controller"] = controller
         with tempfile.TemporaryDirectory(prefix="fmubuild_") as tmp:
             tmp = Path(tmp)

@@ -152,7 +152,8 @@ def _design_kwargs(args) -> dict:
     """The design keywords of build_fmus / design_report from the command-line options."""
     return {"state_weight": args.state_weight, "input_weight": args.input_weight,
             "theta_weight": args.theta_weight, "energy_weight": args.energy_weight,
-            "passivity": args.passivity, "reduction": args.reduction}
+            "passivity": args.passivity, "reduction": args.reduction, "synthesis": args.synthesis,
+            "observer_scale": args.observer_scale, "static_gain": args.static_gain}
 
 
 def cmd_design(args) -> int:
@@ -162,7 +163,8 @@ def cmd_design(args) -> int:
     if args.out:
         from .lifecycle import check_output_dir
         check_output_dir(args.out, "--out")
-    report, d, plant = design_report(params, args.order, horizon=args.horizon, seed=args.seed, **_design_kwargs(args))
+    report, d, plant = design_report(params, args.order, horizon=args.horizon, seed=args.seed,
+                                     refine_factor=args.refine_factor, baselines=args.baselines, **_design_kwargs(args))
     ok = report["passed"] or args.allow_failed_checks
     if args.out:
         write_design_outputs(args.out, report, d, plant, params, controller=ok)
@@ -274,6 +276,16 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--reduction", choices=("ecm", "phirka"), default=D.DEFAULT_REDUCTION,
                        help="'ecm' (default): LQG balancing + effort-constraint reduction; 'phirka': pH-IRKA "
                             "(pyMOR) of the plant, then the same synthesis and certificate")
+        p.add_argument("--synthesis", choices=D.SYNTHESES, default=D.DEFAULT_SYNTHESIS,
+                       help="'paper' (default): the paper's Q-conjugated LQG on the reduced model (passive after "
+                            "--passivity enforce); 'pr-lqg': positive-real LQG, passive by construction (no "
+                            "enforcement); 'static': collocated rate feedback u = k y realised as a pH lag "
+                            "(see docs/design_report.md)")
+        p.add_argument("--observer-scale", type=_positive("--observer-scale"), default=D.DEFAULT_OBSERVER_SCALE,
+                       metavar="A", help=f"storage scale alpha of --synthesis pr-lqg (> 0; default "
+                                         f"{D.DEFAULT_OBSERVER_SCALE:g})")
+        p.add_argument("--static-gain", type=_positive("--static-gain"), default=None, metavar="K",
+                       help="gain k of --synthesis static (> 0; default: tuned on the design's quadratic cost)")
         p.add_argument("--seed", type=int, default=0, metavar="S",
                        help="seed of the pH-IRKA starting point (integer >= 0; default 0; only with --reduction phirka)")
         p.add_argument("--allow-failed-checks", action="store_true",
@@ -292,6 +304,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, metavar="DIR",
                    help="write controller.json, design.json and PNG figures to DIR")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.add_argument("--refine-factor", type=int, default=4, metavar="F",
+                   help="margins also on a true plant with F x N elements (integer >= 1; default 4; capped at "
+                        "N = 200, the dense limit of the margin computation)")
+    p.add_argument("--baselines", action="store_true",
+                   help="also compute the comparison table (static rate feedback, LQGBT, pH-IRKA, pr-lqg, the "
+                        "default) on the same plant and write baselines.png with --out (needs N <= 100)")
     p.set_defaults(func=cmd_design)
 
     p = sub.add_parser("build", help="build the FMUs",

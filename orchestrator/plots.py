@@ -156,3 +156,40 @@ def plot_step_size(path, history: dict, rejections: dict, title: str):
     axes[1].set_xlabel("time [s]")
     axes[1].grid(True, which="both", alpha=0.3)
     _save(fig, path)
+
+
+def plot_baselines(path, rows):
+    """baselines.png: theta_b step responses of every candidate and a bar chart of their margins."""
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 4.5), gridspec_kw={"width_ratios": [3, 2]})
+    t = rows[0]["step"]["t"]
+    ax.plot(t, rows[0]["step"]["open"], color="0.7", lw=2.5, label="open loop")
+    for i, r in enumerate(rows):
+        ax.plot(t, r["step"]["closed"], label=r["label"], **dict(_STYLES[i % len(_STYLES)], lw=1.2, alpha=1.0))
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("angular position at b [rad]")
+    ax.set_title("Unit step torques, exact response on the design mesh")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=6)
+    labels = [r["label"].split(",")[0] + ("" if r["kind"] == "design" else f" ({r['kind']})") for r in rows]
+    y = np.arange(len(rows))
+    def dm(r, key):
+        m = r["margins"][key]
+        v = m.get("delay_margin")
+        return np.nan if "skipped" in m else (np.inf if v is None else 1e3 * v)
+    d1 = np.array([dm(r, "design") for r in rows])
+    d2 = np.array([dm(r, "refined") for r in rows])
+    fin = np.concatenate([d1[np.isfinite(d1)], d2[np.isfinite(d2)], [1.0]])
+    cap = 2 * fin.max()
+    bx.barh(y - 0.2, np.where(np.isinf(d1), cap, d1), height=0.4,
+            label=f"design mesh N = {rows[0]['margins']['design']['N']}")
+    bx.barh(y + 0.2, np.where(np.isinf(d2), cap, d2), height=0.4,
+            label=f"refined N = {rows[0]['margins']['refined'].get('N')}")
+    bx.set_xscale("log")
+    bx.set_yticks(y)
+    bx.set_yticklabels(labels, fontsize=6)
+    bx.set_xlabel("input delay margin [ms] (bar at the right edge: infinite)")
+    bx.legend(fontsize=7)
+    bx.grid(True, alpha=0.3, axis="x")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

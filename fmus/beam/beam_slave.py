@@ -10,7 +10,7 @@ from fmus.beam.model import beam_model
 from fmus.parameters import PlantParameters, range_problems
 from fmus.slave_base import POWER_NOTE, PortHamiltonianSlave
 
-BEAM_PARAMETERS = ("L", "rho", "I_rho", "EI", "K")
+BEAM_PARAMETERS = ("L", "rho", "I_rho", "EI", "K", "tau_kv")
 
 
 class BeamBase(PortHamiltonianSlave):

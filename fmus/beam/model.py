@@ -45,6 +45,7 @@ __all__ = [
     "BOUNDARY_OUTPUTS",
     "BeamModel",
     "beam_model",
+    "kelvin_voigt_dissipation",
     "torque_input_matrix",
 ]
 
@@ -160,6 +161,37 @@ class BeamModel:
         return self.static_state(F0, T0)
 
 
+def kelvin_voigt_dissipation(params: PlantParameters):
+    r"""Dissipation matrix of Kelvin-Voigt (strain-rate) damping with retardation time tau_kv.
+
+    The viscous shear force :math:`c_s \dot\gamma` and moment :math:`c_b \dot\kappa` with
+    :math:`c_s = 	au_{kv} K`, :math:`c_b = 	au_{kv} EI` dissipate, in cell i,
+    :math:`b\,(c_s \dot\gamma_i^2 + c_b \dot\kappa_i^2)`. The strain rates are rows of J applied to
+    the co-energies, :math:`b\dot\gamma = (M e_2 - \Phi e_4)_i`, :math:`b\dot\kappa = (M e_4)_i`, so
+
+    .. math:: R = D_s^T 	frac{c_s}{b} D_s + D_b^T 	frac{c_b}{b} D_b,\quad
+              D_s = [0, M, 0, -\Phi]_{1..N-1},\ D_b = [0, 0, 0, M]_{1..N-1},
+
+    symmetric positive semidefinite by construction (the pH structure and the energy identity
+    hold). Cell N is left undamped: its strain rates contain the boundary input v(b), w(b), and
+    damping it would give the beam a direct feedthrough (an O(1/N) omission that vanishes
+    under refinement). Zero matrix when tau_kv = 0.
+    """
+    p = params
+    N, b = p.N, p.b
+    n = 4 * N
+    if p.tau_kv == 0 or N < 2:
+        return sp.csr_matrix((n, n))
+    I = sp.identity(N, format="csr")
+    Mm = sp.diags([-np.ones(N), np.ones(N - 1)], [0, 1], shape=(N, N), format="csr")
+    Z = sp.csr_matrix((N, N))
+    Ds = sp.hstack([Z, Mm, Z, -b * I], format="csr")[:N - 1]
+    Db = sp.hstack([Z, Z, Z, Mm], format="csr")[:N - 1]
+    cs, cb = p.tau_kv * p.K / b, p.tau_kv * p.EI / b
+    R = cs * (Ds.T @ Ds) + cb * (Db.T @ Db)
+    return sp.csr_matrix(0.5 * (R + R.T))
+
+
 def beam_model(params: PlantParameters, sparse=None) -> BeamModel:
     """Assemble the discretised Timoshenko beam.
 
@@ -188,7 +220,7 @@ def beam_model(params: PlantParameters, sparse=None) -> BeamModel:
         np.full(N, p.EI / b), np.full(N, 1.0 / (p.I_rho * b)),
     ])
     Q = sp.diags(qdiag, format="csr")
-    R = sp.csr_matrix((4 * N, 4 * N))
+    R = kelvin_voigt_dissipation(p)
     nt = len(p.actuators)
     B = np.zeros((4 * N, 4 + nt))
     B[N - 1, 0] = 1.0            # v(b) -> x1_N

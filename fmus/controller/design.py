@@ -74,6 +74,10 @@ __all__ = [
     "full_order_checks",
     "phirka_reduction",
     "slowest_visible_mode",
+    "pr_lqg",
+    "SYNTHESES",
+    "DEFAULT_SYNTHESIS",
+    "DEFAULT_OBSERVER_SCALE",
 ]
 
 #: Weight on the squared angular position at b, theta_b^2 (a physical, mesh-independent quantity).
@@ -331,6 +335,69 @@ def _controller_system(J, Rc, Q, F, m):
         return PHSystem(J, Rc, Q, F, input_names=names, sparse=False, tol=1e-13)
     except ValueError:
         return _RawController(J, Rc, Q, F)
+
+
+#: Synthesis of the controller: the paper's Q-conjugated LQG (Theorem 1) of the reduced model, the
+#: positive-real LQG whose passivity follows from the synthesis (:func:`pr_lqg`), or the static
+#: collocated rate feedback (:mod:`fmus.controller.baselines`, realised as a pH lag).
+SYNTHESES = ("paper", "pr-lqg", "static")
+DEFAULT_SYNTHESIS = "paper"
+#: Storage scale alpha of :func:`pr_lqg` (controller storage alpha*Pc, observer gain B Rt^-1 / alpha).
+DEFAULT_OBSERVER_SCALE = 0.03
+
+
+def pr_lqg(plant: PHSystem, state_weight, input_weight, observer_scale: float = DEFAULT_OBSERVER_SCALE) -> LQGDesign:
+    r"""Positive-real LQG controller for a passive (pH) plant: passive by construction.
+
+    In the spirit of Lozano-Leal and Joshi (dissipative LQG-type controllers): with
+    :math:`C = B^T Q` and a storage scale :math:`\alpha > 0`, solve the control Riccati
+    equation with the collocated output added to the state weight,
+
+    .. math:: A^T P + P A - P B R_t^{-1} B^T P + Q_t + \alpha^{-2} C^T R_t^{-1} C = 0,
+
+    and take :math:`K = R_t^{-1} B^T P`, the output-injection filter :math:`F = \alpha^{-1} B R_t^{-1}`
+    (its error dynamics :math:`A - FC = (J - R - \alpha^{-1} B R_t^{-1} B^T) Q` are those of the
+    plant with added damping, stable for every pH plant), and :math:`A_k = A - BK - FC`. With the
+    storage :math:`X = \alpha P`, :math:`X F = K^T` and
+
+    .. math:: -(A_k^T X + X A_k) = \alpha Q_t + W R_t^{-1} W^T \succeq 0,\quad
+              W = \sqrt\alpha\, P B + C^T / \sqrt\alpha,
+
+    so the KYP inequality holds exactly: the controller is passive with storage
+    :math:`\tfrac12 z^T X z`, as the pH system :math:`Q_c = X`, :math:`B_c = F`,
+    :math:`J_c - R_c = A_k X^{-1}`, :math:`R_c = X^{-1} (\alpha Q_t + W R_t^{-1} W^T) X^{-1} / 2`.
+    No projection is involved. ``Pf``, ``Qv`` of the result are set to ``F``-related quantities
+    for reporting only (``Pf = X^{-1}``; ``Qv`` the empty matrix).
+    """
+    if plant.nconstraints:
+        raise DesignError("the LQG design needs an unconstrained plant: eliminate the clamp first")
+    a = float(observer_scale)
+    if not (np.isfinite(a) and a > 0):
+        raise DesignError(f"observer scale must be a finite number > 0; got {observer_scale!r}")
+    s = plant.dense()
+    n, m = s.nstates, s.ninputs
+    Qt = _weight_matrix(state_weight, n, "state weight", semidefinite=True)
+    Rt = _weight_matrix(input_weight, m, "input weight")
+    A, B, Q = s.A, s.B, s.Q
+    C = B.T @ Q
+    Rinv = np.linalg.inv(Rt)
+    Qaug = Qt + C.T @ Rinv @ C / a ** 2
+    Qaug = 0.5 * (Qaug + Qaug.T)
+    P, res, refined = _solve_care(A, B, Qaug, Rt)
+    K = Rinv @ B.T @ P
+    F = B @ Rinv / a
+    X = a * P
+    W = np.sqrt(a) * P @ B + C.T / np.sqrt(a)
+    M = a * Qt + W @ Rinv @ W.T                       # = -(Ak^T X + X Ak), PSD by construction
+    Xinv = np.linalg.inv(X)
+    Xinv = 0.5 * (Xinv + Xinv.T)
+    Rc = 0.5 * Xinv @ (0.5 * (M + M.T)) @ Xinv
+    Rc = 0.5 * (Rc + Rc.T)
+    Ak = A - B @ K - F @ C
+    Jc = Ak @ Xinv + Rc
+    Jc = 0.5 * (Jc - Jc.T)
+    ctrl = _controller_system(Jc, Rc, 0.5 * (X + X.T), F, m)
+    return LQGDesign(s, Qaug, Rt, P, Xinv, np.zeros((0, 0)), K, F, ctrl, res, refined, float("nan"), Rc)
 
 
 def lqg_balance(plant: PHSystem, Pc: np.ndarray):
@@ -915,7 +982,9 @@ def design_reduced_controller(plant, order: int = DEFAULT_ORDER, state_weight=DE
                               horizon: float = DEFAULT_HORIZON, dt: float = 0.05, *,
                               theta_weight=DEFAULT_THETA_WEIGHT, energy_weight=DEFAULT_ENERGY_WEIGHT,
                               reduction: str = DEFAULT_REDUCTION, seed: int = DEFAULT_SEED,
-                              full_checks: bool = True, model: str = "auto") -> ReducedDesign:
+                              full_checks: bool = True, model: str = "auto", synthesis: str = DEFAULT_SYNTHESIS,
+                              observer_scale: float = DEFAULT_OBSERVER_SCALE, static_gain=None,
+                              lag_bandwidth: float | None = None) -> ReducedDesign:
     r"""Reduced-order passive LQG controller for a :class:`~fmus.plant.Plant`, verified on the full plant.
 
     Parameters
@@ -939,6 +1008,17 @@ def design_reduced_controller(plant, order: int = DEFAULT_ORDER, state_weight=DE
     full_checks : bool
         Compute :func:`full_order_checks` (for 'phirka' they describe the full-order
         design with the same weights, which that route does not otherwise need).
+    synthesis : {'paper', 'pr-lqg'}
+        Synthesis of the reduced controller on the reduced model: 'paper', the Q-conjugated
+        LQG of Theorem 1 (:func:`q_conjugated_lqg`; passive only after enforcement in general);
+        'pr-lqg', the positive-real LQG (:func:`pr_lqg`), passive by construction (no
+        enforcement step is ever needed; ``passivity`` only matters if rounding broke it).
+    observer_scale : float
+        alpha of :func:`pr_lqg` (> 0).
+    static_gain, lag_bandwidth : float, optional
+        For ``synthesis='static'``: the gain k of u_c = k y (default: tuned on the quadratic cost,
+        :func:`fmus.controller.baselines.tune_static_gain`) and the bandwidth of its pH realisation
+        (default ``baselines.STATIC_LAG_BANDWIDTH``). ``order`` and ``reduction`` are then unused.
     model : {'auto', 'dense', 'modal'}
         'dense': the dense restricted plant (4N states) and dense verification; 'modal':
         the large-mesh route (structured plant, :func:`modal_projection` onto
@@ -957,6 +1037,8 @@ def design_reduced_controller(plant, order: int = DEFAULT_ORDER, state_weight=DE
         raise DesignError(f"passivity must be 'check' or 'enforce'; got {passivity!r}")
     if reduction not in ("ecm", "phirka"):
         raise DesignError(f"reduction must be 'ecm' or 'phirka'; got {reduction!r}")
+    if synthesis not in SYNTHESES:
+        raise DesignError(f"synthesis must be one of {', '.join(SYNTHESES)}; got {synthesis!r}")
     lo, hi = HORIZON_RANGE
     if not (np.isfinite(horizon) and lo <= horizon <= hi):
         raise DesignError(f"horizon must be between {lo:g} and {hi:g} s; got {horizon:g}")
@@ -976,7 +1058,7 @@ def design_reduced_controller(plant, order: int = DEFAULT_ORDER, state_weight=DE
         st = plant.structured
         if np.ndim(state_weight) == 2:
             raise DesignError(f"a matrix state weight needs the dense design model (4N <= {DENSE_MAX_STATES})")
-        if reduction == "ecm" or full_checks:
+        if reduction == "ecm" or full_checks or synthesis == "static":
             fom, Vm = modal_projection(st, MODAL_EIGENVALUES)
             route = {"design_model": f"pH modal projection of the structured plant onto its {MODAL_EIGENVALUES} "
                                      f"eigenvalues nearest 0 ({fom.nstates} states)"}
@@ -999,14 +1081,38 @@ def design_reduced_controller(plant, order: int = DEFAULT_ORDER, state_weight=DE
             Qt = design_weights(plant, theta_weight, energy_weight, state_weight)
         timings["model"] = time.perf_counter() - t0
     full = None
-    if fom is not None and (reduction == "ecm" or full_checks):
+    static = synthesis == "static"
+    if fom is not None and not static and (reduction == "ecm" or full_checks):
         t0 = time.perf_counter()
         full = q_conjugated_lqg(fom, Qt, input_weight)
         timings["riccati_full"] = time.perf_counter() - t0
     Rt = full.Rt if full is not None else _weight_matrix(input_weight, plant.fom.ninputs, "input weight")
     t0 = time.perf_counter()
     info = {}
-    if reduction == "ecm":
+    if static:
+        from .baselines import STATIC_LAG_BANDWIDTH, static_feedback_realisation, tune_static_gain
+
+        wc = STATIC_LAG_BANDWIDTH if lag_bandwidth is None else lag_bandwidth
+        row_s = st.theta_row @ Vm if large else plant.output_rows("restricted", ("theta_b",))[0]
+        cost = None
+        if static_gain is None:
+            k, cost = tune_static_gain(fom, row_s, float(theta_weight), float(input_weight))
+        else:
+            k = float(static_gain)
+            if not (np.isfinite(k) and k > 0):
+                raise DesignError(f"static gain must be a finite number > 0; got {static_gain!r}")
+        try:
+            ctrl0 = static_feedback_realisation(k, plant.fom.ninputs, wc)
+        except ValueError as exc:
+            raise DesignError(str(exc)) from None
+        info = {"static_gain": k, "tuned": static_gain is None, "tuned_cost": cost, "lag_bandwidth": float(wc)}
+        red = None
+        reduced = LQGDesign(fom, Qt, Rt, None, None, np.zeros((0, 0)), None, None, ctrl0, 0.0, 0, float("nan"),
+                            ctrl0.R)
+        mu, V, bal, bal_err = np.zeros(0), None, None, float("nan")
+        timings["static_gain"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+    elif reduction == "ecm":
         mu, V, bal = lqg_balance(fom, full.Pc)
         Pc_b = V.T @ full.Pc @ V
         T = V.T @ fom.Q
@@ -1034,7 +1140,10 @@ def design_reduced_controller(plant, order: int = DEFAULT_ORDER, state_weight=DE
         V, bal, bal_err = Vr, None, float("nan")
         timings["phirka"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-    reduced = q_conjugated_lqg(red, 0.5 * (Qt_r + Qt_r.T), Rt)
+    if synthesis == "pr-lqg":
+        reduced = pr_lqg(red, 0.5 * (Qt_r + Qt_r.T), Rt, observer_scale)
+    elif not static:
+        reduced = q_conjugated_lqg(red, 0.5 * (Qt_r + Qt_r.T), Rt)
     timings["reduced_design"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     ctrl = reduced.controller
@@ -1098,7 +1207,7 @@ def design_reduced_controller(plant, order: int = DEFAULT_ORDER, state_weight=DE
             slow = {}
     timings["verification"] = time.perf_counter() - t0
     fchecks = {}
-    if full_checks and full is not None:
+    if full_checks and full is not None and not static:
         t0 = time.perf_counter()
         fchecks = full_order_checks(full)
         if large:
@@ -1114,8 +1223,12 @@ def design_reduced_controller(plant, order: int = DEFAULT_ORDER, state_weight=DE
     settings = {"order": order, "theta_weight": float(theta_weight), "energy_weight": float(energy_weight),
                 "state_weight": float(state_weight) if np.ndim(state_weight) == 0 else "matrix",
                 "input_weight": float(input_weight), "passivity": passivity, "reduction": reduction,
-                "seed": int(seed) if reduction == "phirka" else None, "horizon": float(horizon)}
-    d = ReducedDesign(full, mu, V, bal, red, reduced, ctrl, cert, enforced, cl, maxre, metrics, order,
+                "seed": int(seed) if reduction == "phirka" else None, "horizon": float(horizon),
+                "synthesis": synthesis, "observer_scale": float(observer_scale) if synthesis == "pr-lqg" else None,
+                "static_gain": info.get("static_gain") if static else None}
+    if static:
+        settings["order"] = 0
+    d = ReducedDesign(full, mu, V, bal, red, reduced, ctrl, cert, enforced, cl, maxre, metrics, 0 if static else order,
                       bal_err, timings, reduction, info, fchecks, slow, checks, settings)
     d.route = route
     d.open_loop_max_real_part = ol_maxre
