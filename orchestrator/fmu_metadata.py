@@ -81,6 +81,7 @@ SI_UNITS = {
     "N/m": ({"kg": 1, "s": -2}, "translational stiffness"),
     "N.m/rad": ({"kg": 1, "m": 2, "s": -2, "rad": -1}, "rotational stiffness"),
     "N.s/m": ({"kg": 1, "s": -1}, "translational damping"),
+    "s": ({"s": 1}, "time (Kelvin-Voigt retardation time)"),
     "N.m.s/rad": ({"kg": 1, "m": 2, "s": -1, "rad": -1}, "rotational damping"),
 }
 

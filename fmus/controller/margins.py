@@ -158,7 +158,8 @@ def _poles_grid(lams, w_lo, w_hi, per_pole=24):
         offs = np.geomspace(d * 0.2, max(0.5 * wk, d * 0.3), per_pole)
         pts.append(wk + offs)
         pts.append(wk - offs[offs < wk])
-        pts.append([wk])
+        if abs(lam.real) > 1e-9 * wk:
+            pts.append([wk])
     return np.concatenate(pts) if pts else np.zeros(0)
 
 
