@@ -7,7 +7,9 @@ from numpy.random.default_rng(seed).
 Run: python benchmarks/design_report.py [--out docs/design_report.md] [--quick]
 """
 import argparse
+import json
 import os
+import re
 import time
 
 import numpy as np
@@ -214,6 +216,10 @@ def main():
                    "spectrum at N = 100); that the remaining eigenvalues have Re <= 0 follows from passivity, strict "
                    "stability of those untouched modes is not verified there (`design --json`, `route`).")
 
+    # ------------------------------------------------------------ margins, baselines, pr-lqg, Kelvin-Voigt
+    lead, margin_sections, J = robustness_sections(Ns, plants, designs, os.path.dirname(a.out))
+    S.extend(margin_sections)
+
     # ------------------------------------------------------------ convergence figure
     import matplotlib
     matplotlib.use("Agg")
@@ -266,11 +272,253 @@ def main():
             "says which passed (`checks`, `failed_checks`, `passed`). Example: `python -m orchestrator design "
             "--order 8 --passivity check` exits 1: the order-8 controller is not certified passive, does not "
             "stabilise the full plant and misses the tail floor.")
+    head = head.replace("## Chain\n\n", lead + "\n\n## Chain\n\n", 1)
     body = "\n\n".join([head] + S)
     body += "\n"
     with open(a.out, "w") as f:
         f.write(body)
-    print(f"wrote {a.out} and {fig_path} in {time.perf_counter() - t_start:.0f} s")
+    J["numbers"] = numbers_in(body)
+    json_path = os.path.splitext(a.out)[0] + ".json"
+    with open(json_path, "w") as f:
+        json.dump(json_safe(J), f, indent=1)
+    print(f"wrote {a.out}, {json_path} and {fig_path} in {time.perf_counter() - t_start:.0f} s")
+
+
+NUMBER = re.compile(r"(?<![\w.])[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:e[-+]?\d+)?(?![\w.])")
+
+
+def numbers_in(text: str) -> list:
+    """Every numeric token of a markdown text, in order (the docs-numbers test compares these)."""
+    return NUMBER.findall(text)
+
+
+def json_safe(v):
+    if isinstance(v, dict):
+        return {str(k): json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [json_safe(x) for x in v]
+    if isinstance(v, (float, np.floating)):
+        return float(v) if np.isfinite(v) else None
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return v
+
+
+def ms(v):
+    return "inf" if v is None else f"{1e3 * v:.3g}"
+
+
+def gmr(g):
+    return f"[{fmt(g[0])}, {'inf' if g[1] is None else fmt(g[1])}]"
+
+
+def robustness_sections(Ns, plants, designs, docs_dir):
+    """Margins of the default on every mesh, the baseline table, pr-lqg, Kelvin-Voigt (issue 20)."""
+    from fmus.controller import baselines as BL
+    from fmus.controller.design import DEFAULT_OBSERVER_SCALE
+    from fmus.controller.margins import ModalPlant, loop_margins
+    from orchestrator.plots import plot_baselines
+    from orchestrator.reports import baseline_verdict
+
+    J = {"margins_default": {}, "baselines": None, "pr_lqg": {}, "kelvin_voigt": {}}
+    out = []
+    modal = {}
+
+    def mp(N, tau_kv=0.0):
+        key = (N, tau_kv)
+        if key not in modal:
+            modal[key] = ModalPlant(assemble_plant(PlantParameters(N=N, tau_kv=tau_kv)).structured.dense())
+        return modal[key]
+
+    # -- margins of the default design on its mesh and on true plants N = 10, 20, 40, 80 (design at N = 10)
+    rows = []
+    for N, d in designs.items():
+        mg = BL.margins_on_meshes(PlantParameters(N=N), d.controller,
+                                  modal=mp(N) if 4 * N <= BL.MARGIN_MAX_STATES else None,
+                                  refined_modal=None)
+        J["margins_default"][N] = mg
+        for key in ("design", "refined"):
+            m = mg[key]
+            if "skipped" in m:
+                rows.append([N, key, m.get("N") or "-", m["skipped"], "", "", "", "", ""])
+                continue
+            rows.append([N, key, m["N"], ms(m["delay_margin"]), "; ".join(gmr(g) for g in m["gain_margins"]),
+                         gmr(m["simultaneous_gain_margin"]), fmt(m["disk_margin"]), fmt(m["decay_rate"]),
+                         f"{fmt(m['passivity_index']['nu'])} / {fmt(m['passivity_index']['rho'])}"])
+    c10 = designs[Ns[0]].controller
+    true_rows = []
+    J["true_plants"] = {}
+    for Nt in (10, 20, 40, 80):
+        m = loop_margins(mp(Nt), c10)
+        ms_ = loop_margins(mp(Nt), BL.static_rate_feedback(100.0))
+        J["true_plants"][Nt] = {"default": m, "static_100": ms_}
+        true_rows.append([Nt, ms(m["delay_margin"]), ms(ms_["delay_margin"]), fmt(m["decay_rate"]),
+                          gmr(m["gain_margins"][1]), fmt(m["disk_margin"])])
+    out.append("## Margins\n\n"
+               "Every margin is a property of the continuous-time loop, plant input = -u_c, broken at the plant input "
+               "(`fmus.controller.margins.loop_margins`): the **input delay margin** (smallest common delay on the "
+               "three actuators that destabilises: where an eigenvalue of L(jw) crosses the unit circle, w tau = "
+               "arg(lambda) - pi mod 2 pi), the **per-channel gain margins** (actuator i times g, the others exact: "
+               "the interval of g around 1 that keeps the loop stable, from the real crossings of T_ii(jw)), the "
+               "**simultaneous gain margin** (all actuators times g), the balanced **disk margin** of the MIMO loop "
+               "(full complex block, 1 / sup sigma_max(S - I/2), a lower bound of the structured multiloop one; "
+               "alpha guarantees gains in [(1 - alpha/2)/(1 + alpha/2), (1 + alpha/2)/(1 - alpha/2)] and phases "
+               "within 2 atan(alpha/2)), the **closed-loop decay rate** -max Re lambda, and the controller's "
+               "**passivity index** nu = 1/2 min lambda_min(K + K^H) (input feed-forward: > 0 excess, < 0 shortage) "
+               "and rho = 1/2 min lambda_min(K^-1 + K^-H) (output feedback: > 0 output strictly passive). The "
+               "frequency responses are evaluated in modal form on a log grid plus clusters around every lightly "
+               "damped pole; crossings are refined by Brent's method. `tests/unit/test_margins.py` checks the delay "
+               "margin by closed-loop eigenvalues with a 40-section Pade delay at 0.95 and 1.05 tau, the gain "
+               "margins likewise, at N = 10 and 40, and static rate feedback against its closed form. "
+               f"`design` prints them and `design --json` reports them under `margins`; the refined true plant has "
+               f"{BL.DEFAULT_REFINE_FACTOR} x the design mesh (`--refine-factor`), capped at N = "
+               f"{BL.MARGIN_MAX_STATES // 4} (the dense limit of the computation).\n\n"
+               "Default design, each on its design mesh and on the refined plant:\n\n"
+               + table(["design N", "plant", "plant N", "delay margin [ms]", "per-channel gain margins",
+                        "simultaneous gain margin", "disk margin", "decay rate [1/s]", "nu / rho"], rows)
+               + f"\n\nThe controller designed at N = {Ns[0]} on true plants of finer meshes, against static rate "
+                 "feedback k = 100:\n\n"
+               + table(["true plant N", "delay margin, default [ms]", "delay margin, static k = 100 [ms]",
+                        "decay rate, default [1/s]", "gain margin of actuator 2, default", "disk margin, default"],
+                       true_rows)
+               + "\n\nThe delay margin of the order-4 design shrinks about 4x per doubling of N (like N^-2): the "
+                 "loop gain stays near 1 at the ever faster, nearly undamped grid modes, where a small delay is a "
+                 "large phase. Static rate feedback loses only 2x per doubling (like N^-1). The decay rate is the "
+                 "damping of the untouched grid modes (about N^-4). The co-simulation step of 10 ms is above the "
+                 "delay margin of the default at every mesh: the explicit (jacobi) coupling, which delays by about "
+                 "a step, is outside what the continuous margins cover; the implicit coupling reproduces the "
+                 "monolithic midpoint loop and has no such delay. The default controller is passive (nu = 0) but "
+                 "not strictly (rho < 0 to rounding: Rc after enforcement has rank 2 at N = 10).")
+
+    # -- baselines at N = 10
+    p10 = plants[Ns[0]]
+    d10 = designs[Ns[0]]
+    des = {"project default (paper synthesis, ECM, order 4)": d10.controller,
+           "pH-IRKA + paper synthesis, order 4": design_reduced_controller(p10, reduction="phirka",
+                                                                            full_checks=False).controller,
+           f"positive-real LQG (pr-lqg, alpha {DEFAULT_OBSERVER_SCALE:g}), order 4":
+               design_reduced_controller(p10, synthesis="pr-lqg", full_checks=False).controller}
+    brows = BL.baseline_suite(p10, des, DEFAULT_THETA_WEIGHT, DEFAULT_INPUT_WEIGHT, 4)
+    verdict = baseline_verdict(brows)
+    J["baselines"] = {"N": Ns[0], "rows": [{k: v for k, v in r.items() if k != "step"} for r in brows],
+                      "verdict": verdict}
+    fig_b = os.path.join(docs_dir, "figures", "baselines.png")
+    os.makedirs(os.path.dirname(fig_b), exist_ok=True)
+    plot_baselines(fig_b, brows)
+    btab = []
+    for r in brows:
+        f, md, mr = r["figures"], r["margins"]["design"], r["margins"]["refined"]
+        btab.append([r["label"], r["order"], fmt(r["passive"]), fmt(f["tail_ratio"]), fmt(f["settling_5"]),
+                     fmt(f["settling_2"]), f"{f['peak']:.4f}", fmt(f["cost"]), ms(md["delay_margin"]),
+                     ms(mr.get("delay_margin")), fmt(md["disk_margin"]), fmt(mr.get("disk_margin")),
+                     gmr(min(md["gain_margins"], key=lambda g: g[1] if g[1] is not None else np.inf))])
+    out.append(f"## Baselines (N = {Ns[0]}, refined plant N = {4 * Ns[0]})\n\n"
+               "![baselines](figures/baselines.png)\n\n"
+               "The same plant, the same figures, computed (`fmus.controller.baselines.baseline_suite`; "
+               "`python -m orchestrator design --baselines`): static collocated rate feedback u_c = k y with k tuned "
+               "on the cost and with the hand-tuned k = 150, a standard (not passive) LQG balanced truncation of "
+               "order 4 (pyMOR `LQGBTReductor` of the plant, standard LQG with stabilising Riccati solutions on the "
+               "reduced model, process-noise scale of lowest cost), pH-IRKA + the paper's synthesis, the "
+               "positive-real LQG and the project's default. Step figures from the exact (matrix-exponential) "
+               "response on the design mesh; cost = the H2 cost of unit torque impulses, sum_i int 100 theta_b^2 + "
+               "0.1 |u_c|^2 dt (the design's weights); the gain margin column is the weakest actuator.\n\n"
+               + table(["candidate", "order", "passive", "tail ratio", "5 % settling [s]", "2 % settling [s]",
+                        "peak [rad]", "cost", "delay margin [ms]", "delay margin refined [ms]", "disk margin",
+                        "disk margin refined", "weakest per-channel gain margin"], btab)
+               + "\n\n" + "\n".join(f"* {line}." for line in verdict["lines"]))
+
+    # -- pr-lqg: alpha sweep and the by-construction claim
+    arows = []
+    for alpha in (0.01, 0.02, 0.03, 0.05, 0.1):
+        d = design_reduced_controller(p10, synthesis="pr-lqg", observer_scale=alpha, full_checks=False)
+        m = loop_margins(mp(40), d.controller)
+        r = d.metrics["closed_response"]
+        J["pr_lqg"].setdefault("alpha", {})[alpha] = {"tail": d.metrics["theta_b_tail_ratio"], "s5": r["settling_5"],
+                                                      "s2": r["settling_2"], "dm40": m["delay_margin"]}
+        arows.append([alpha, fmt(d.metrics["theta_b_tail_ratio"]), fmt(r["settling_5"]), fmt(r["settling_2"]),
+                      f"{r['peak']:.4f}", ms(m["delay_margin"]), fmt(m["disk_margin"])])
+    crow = []
+    for N in [n for n in (10, 20, 50, 100) if n in plants]:
+        d = design_reduced_controller(plants[N], synthesis="pr-lqg", passivity="check", full_checks=False)
+        J["pr_lqg"].setdefault("by_mesh", {})[N] = {"enforced": d.passivity_enforced, "Rc_min": d.certificate["Rc_min_eig"],
+                                                   "maxre": d.closed_loop_max_real_part,
+                                                   "tail": d.metrics["theta_b_tail_ratio"]}
+        crow.append([N, fmt(d.passivity_enforced), fmt(d.certificate["Rc_min_eig"]), fmt(d.certificate["popov_min"]),
+                     fmt(d.closed_loop_max_real_part), fmt(d.metrics["theta_b_tail_ratio"]),
+                     fmt(d.metrics["closed_response"]["settling_5"]), fmt(not d.failed_checks)])
+    out.append("## Passivity by construction: positive-real LQG (`--synthesis pr-lqg`)\n\n"
+               "With the default weights the paper's synthesis cannot be passive by itself: in Q^(1/2) coordinates "
+               "Qv = Qt + 2 [Pc, J], a traceless commutator with negative eigenvalues at every N, so its reduced "
+               "controller has an indefinite Rc and is passive only after the enforcement step (and at N >= 20 the "
+               "unenforced order-4 controller is unstable on its own reduced model). The positive-real LQG "
+               "(`fmus.controller.design.pr_lqg`, in the spirit of Lozano-Leal and Joshi's dissipative LQG) makes "
+               "passivity a consequence of the synthesis: the collocated output is added to the state weight, "
+               "Qt + alpha^-2 C^T Rt^-1 C, the filter is the output injection F = alpha^-1 B Rt^-1 (its error "
+               "dynamics are the plant with added damping, stable for every pH plant), and with storage X = alpha P "
+               "-(A_k^T X + X A_k) = alpha Qt + W Rt^-1 W^T >= 0 exactly (W = sqrt(alpha) P B + C^T / sqrt(alpha)), "
+               "so the controller is a pH system with Rc >= 0 by construction. It is applied to the same ECM-reduced "
+               "model as the paper's synthesis. No LMI solver is needed (the KYP inequality holds in closed form), "
+               "so no convex-optimisation dependency was added.\n\n"
+               f"Storage scale alpha at N = {Ns[0]} (delay and disk margin on the N = 40 plant):\n\n"
+               + table(["alpha", "tail ratio", "5 % settling [s]", "2 % settling [s]", "peak [rad]",
+                        "delay margin N = 40 [ms]", "disk margin N = 40"], arows)
+               + f"\n\nalpha = {DEFAULT_OBSERVER_SCALE:g} is the default of `--observer-scale`. With "
+                 "`--passivity check` (no enforcement possible) on every mesh:\n\n"
+               + table(["N", "enforced", "min eig Rc", "Popov min", "closed-loop max Re", "tail ratio",
+                        "5 % settling [s]", "all checks"], crow))
+
+    # -- Kelvin-Voigt damping: margins N = 10..200
+    kv_rows = []
+    for tau in (0.0, 1e-3):
+        for N in Ns:
+            pk = plants[N] if tau == 0 else assemble_plant(PlantParameters(N=N, tau_kv=tau))
+            d = designs[N] if tau == 0 else design_reduced_controller(pk, full_checks=False)
+            mk = BL.margins_on_meshes(pk.params, d.controller, modal=mp(N, tau) if 4 * N <= BL.MARGIN_MAX_STATES
+                                      else None)["design"]
+            st = loop_margins(mp(N, tau), BL.static_rate_feedback(150.0)) if 4 * N <= BL.MARGIN_MAX_STATES else None
+            J["kelvin_voigt"].setdefault(str(tau), {})[N] = {"design": mk, "static_150_delay": st and st["delay_margin"],
+                                                            "tail": d.metrics["theta_b_tail_ratio"]}
+            if "skipped" in mk:
+                kv_rows.append([fmt(tau), N, mk["skipped"], "", "", "", "", ""])
+                continue
+            kv_rows.append([fmt(tau), N, ms(mk["delay_margin"]), ms(st["delay_margin"]) if st else "n/a",
+                            fmt(mk["disk_margin"]), fmt(mk["decay_rate"]),
+                            gmr(min(mk["gain_margins"], key=lambda g: g[1] if g[1] is not None else np.inf)),
+                            fmt(d.metrics["theta_b_tail_ratio"])])
+    out.append("## Structural damping: Kelvin-Voigt beam (`tau_kv`)\n\n"
+               "`tau_kv` [s] is the Kelvin-Voigt retardation time of the beam material: shear force K (strain + "
+               "tau_kv strain rate), moment EI (curvature + tau_kv curvature rate). The viscous terms enter the beam's "
+               "R (`fmus.beam.model.kelvin_voigt_dissipation`: R = D_s^T (tau_kv K / b) D_s + D_b^T (tau_kv EI / b) "
+               "D_b, the strain rates being rows of J applied to the co-energies), so the pH structure, the midpoint "
+               "energy identity and the E_diss books hold (`tests/fmu/test_kelvin_voigt.py`, both backends); the "
+               "last cell, whose strain rate contains the boundary input, is left undamped (O(1/N)). Default 0, the "
+               "paper's plant. Each row: the default design for that plant and mesh, margins on its own mesh:\n\n"
+               + table(["tau_kv [s]", "N", "delay margin [ms]", "delay margin, static k = 150 [ms]", "disk margin",
+                        "decay rate [1/s]", "weakest per-channel gain margin", "tail ratio"], kv_rows)
+               + "\n\nWithout structural damping the margins are properties of the mesh (they shrink with N); with "
+                 "it, the decay rate and the margins converge with N: the grid modes are damped like the material, "
+                 "and the margins become properties of the beam.")
+
+    # -- the lead: what the table says, first
+    lead = ["## What the table says (read first)", ""]
+    for line in verdict["lines"]:
+        lead.append(f"* **A baseline wins:** {line} (section [Baselines](#baselines-n--{Ns[0]}-refined-plant-n--"
+                    f"{4 * Ns[0]})).")
+    lead.append("* The project default stays the paper's synthesis (`--synthesis paper`): it is what this suite "
+                "reproduces, and every closed-loop figure of the README, docs/coupling.md, docs/native.md and "
+                "docs/sweeps.md is measured with it. The table does not support it as the best controller for this "
+                "plant: the positive-real LQG (`--synthesis pr-lqg`, passive by construction, no enforcement) "
+                "settles faster at a larger delay margin, and static collocated rate feedback (`--synthesis static "
+                "--static-gain 150`) has 10x to 30x the delay margin, infinite per-channel gain margins and the best "
+                "step figures. Changing the default would regenerate all of those figures; that is left to a "
+                "separate change, and the choice is the user's with the options above.")
+    ok10 = [r["label"] for r in brows if r["margins"]["refined"].get("delay_margin") is None
+            or r["margins"]["refined"]["delay_margin"] >= 0.01]
+    lead.append(f"* On the refined plant (N = {4 * Ns[0]}) the candidates whose input delay margin covers the 10 ms "
+                f"co-simulation step are: {', '.join(ok10) or 'none'} (section [Margins](#margins)).")
+    return "\n".join(lead), out, J
 
 
 if __name__ == "__main__":
