@@ -6,6 +6,10 @@ order 4, reduction 'ecm'): model (assembly + the design model: dense restricted 
 reduced design, certificate, then the verification on the full plant (closed-loop spectrum and
 the theta_b step responses) and the full-order checks, which are reported apart from the design.
 
+Margins (:func:`fmus.controller.baselines.margins_on_meshes`: design mesh and refined true plant) and,
+for N <= 100, the baseline table (:func:`fmus.controller.baselines.baseline_suite`) are timed after the
+design, and their ratio to design + verification is printed (target: margins at most 2x at N = 100).
+
 Part 2 -- default vs previous default (Qt = I in design coordinates, Rt = 1e-3 I, passivity
 'check') vs pH-IRKA (seed 0) at each N: tail ratio, 5 % settling time, peak of theta_b,
 certified passive, stabilising, wall time of the whole call.
@@ -46,6 +50,15 @@ def one(N, reduction="ecm", previous=False, seed=0):
     t["model"] = t.get("model", 0.0) + t_asm
     design = sum(t.get(k, 0.0) for k in STEPS)
     r = d.metrics["closed_response"]
+    if not previous and reduction == "ecm":
+        from fmus.controller import baselines as BL
+        t1 = time.perf_counter()
+        BL.margins_on_meshes(plant.params, d.controller)
+        t["margins"] = time.perf_counter() - t1
+        if 4 * N <= 400:
+            t1 = time.perf_counter()
+            BL.baseline_suite(plant, {"default": d.controller}, 100.0, 0.1, 4)
+            t["baselines"] = time.perf_counter() - t1
     return {"N": N, "states": plant.fom.nstates, "route": d.route["design_model"], "timings": t,
             "design": design, "total": total, "tail": d.metrics["theta_b_tail_ratio"],
             "settling_5": r["settling_5"], "settling_2": r["settling_2"], "peak": r["peak"],
@@ -64,18 +77,22 @@ def run_sub(N, **kw):
 
 def cost_table(Ns):
     lines = ["| N | states | model [s] | Riccati [s] | balancing [s] | reduced design [s] | certificate [s] | "
-             "design total [s] | verification [s] | full-order checks [s] | peak RSS [MB] | design model |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "design total [s] | verification [s] | full-order checks [s] | margins [s] | baselines [s] | "
+             "margins / (design + verification) | peak RSS [MB] | design model |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for N in Ns:
         r = run_sub(N)
         if "error" in r:
             lines.append(f"| {N} | | | | | | | failed: {r['error']} | | | | |")
             continue
         t = r["timings"]
+        base = f"{t['baselines']:.2f}" if "baselines" in t else "not run (N > 100)"
         lines.append(f"| {N} | {r['states']} | {t['model']:.2f} | {t.get('riccati_full', 0):.2f} | "
                      f"{t.get('balancing', 0):.2f} | {t['reduced_design']:.3f} | {t['certificate']:.2f} | "
                      f"**{r['design']:.2f}** | {t['verification']:.2f} | {t.get('full_order_checks', 0):.2f} | "
-                     f"{r['maxrss_mb']:.0f} | {r['route']} |")
+                     f"{t.get('margins', 0):.2f} | {base} | "
+                     f"{t.get('margins', 0) / (r['design'] + t['verification']):.2f} | {r['maxrss_mb']:.0f} | "
+                     f"{r['route']} |")
         print(lines[-1], flush=True)
     return lines
 

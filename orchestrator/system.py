@@ -370,7 +370,8 @@ def _port(p, where, text, units, key):
 
 
 BUILD_KEYS = ("elements", "order", "theta_weight", "energy_weight", "state_weight", "input_weight", "passivity",
-              "reduction", "seed", "allow_failed_checks", "backend", "parameters", "design_parameters")
+              "reduction", "seed", "allow_failed_checks", "backend", "parameters", "design_parameters",
+              "synthesis", "observer_scale", "static_gain")
 
 
 def _build_problems(p, build):
@@ -394,6 +395,15 @@ def _build_problems(p, build):
         _string(p, "build.backend", build["backend"], ("build", "backend"), ("pythonfmu", "native"))
     if "reduction" in build:
         _string(p, "build.reduction", build["reduction"], ("build", "reduction"), ("ecm", "phirka"))
+    if "synthesis" in build:
+        from fmus.controller.design import SYNTHESES
+        _string(p, "build.synthesis", build["synthesis"], ("build", "synthesis"), SYNTHESES)
+    if "observer_scale" in build:
+        _number(p, "build.observer_scale", build["observer_scale"], ("build", "observer_scale"), positive=True,
+                allow_zero=False)
+    if "static_gain" in build:
+        _number(p, "build.static_gain", build["static_gain"], ("build", "static_gain"), positive=True,
+                allow_zero=True)
     if "seed" in build:
         _integer(p, "build.seed", build["seed"], ("build", "seed"), minimum=0)
     if "allow_failed_checks" in build and not isinstance(build["allow_failed_checks"], bool):

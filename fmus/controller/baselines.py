@@ -117,7 +117,7 @@ def static_feedback_realisation(k: float, m: int = 3, bandwidth: float = STATIC_
 
 
 def lqgbt_controller(plant, order: int, theta_row, theta_weight: float, input_weight: float,
-                     noise: float = 1.0, weighted: bool = False) -> dict:
+                     noise=1.0, weighted: bool = False):
     r"""Standard LQG balanced truncation (pyMOR ``LQGBTReductor``) and a standard LQG controller.
 
     The plant (A, B, C) is reduced to order r by LQG balanced truncation; on the reduced model
@@ -129,10 +129,12 @@ def lqgbt_controller(plant, order: int, theta_row, theta_weight: float, input_we
     ``weighted=True`` balances the plant with the weighted angular position as an extra output
     (it destabilises this plant: measured in docs/design_report.md).
 
+    ``noise`` may be a sequence: one reduction, one controller per noise scale (a list is returned).
+
     Returns
     -------
-    dict
-        ``controller`` (:class:`LTI`), ``reduced`` (LTI of the reduced plant).
+    dict (or list of dicts)
+        ``controller`` (:class:`LTI`), ``reduced`` (LTI of the reduced plant), ``noise``.
     """
     from pymor.models.iosys import LTIModel
     from pymor.reductors.bt import LQGBTReductor
@@ -157,11 +159,14 @@ def lqgbt_controller(plant, order: int, theta_row, theta_weight: float, input_we
     Qt = theta_weight * np.outer(ct, ct)
     Rt = input_weight * np.eye(m)
     Pc = sla.solve_continuous_are(Ar, Br, Qt, Rt)
-    Pf = sla.solve_continuous_are(Ar.T, Cr.T, noise * Br @ Br.T, Rt)
     K = np.linalg.solve(Rt, Br.T @ Pc)
-    F = Pf @ Cr.T @ np.linalg.inv(Rt)
-    ctrl = LTI(Ar - Br @ K - F @ Cr, F, K, np.zeros((m, m)))
-    return {"controller": ctrl, "reduced": LTI(Ar, Br, Cr, np.zeros((m, m)))}
+    out = []
+    for q in np.atleast_1d(noise):
+        Pf = sla.solve_continuous_are(Ar.T, Cr.T, float(q) * Br @ Br.T, Rt)
+        F = Pf @ Cr.T @ np.linalg.inv(Rt)
+        out.append({"controller": LTI(Ar - Br @ K - F @ Cr, F, K, np.zeros((m, m))),
+                    "reduced": LTI(Ar, Br, Cr, np.zeros((m, m))), "noise": float(q)})
+    return out if np.ndim(noise) else out[0]
 
 
 def closed_loop_step(plant, controller, theta_row, horizon: float = 100.0, dt: float = 0.05) -> dict:
@@ -293,14 +298,14 @@ def baseline_suite(plant, designs: dict, theta_weight: float, input_weight: floa
     cands.append((f"static rate feedback, k = {STATIC_COMPARISON_GAIN:g} (hand-tuned)", "static",
                   static_rate_feedback(STATIC_COMPARISON_GAIN, m)))
     best = None
-    for noise in LQGBT_NOISE_GRID:
-        try:
-            c = lqgbt_controller(s, order, row, theta_weight, input_weight, noise)["controller"]
-        except Exception:          # noqa: BLE001 - a failed pyMOR/Riccati solve drops that noise scale
-            continue
-        j = quadratic_cost(s, c, row, theta_weight, input_weight)
+    try:
+        variants = lqgbt_controller(s, order, row, theta_weight, input_weight, list(LQGBT_NOISE_GRID))
+    except (np.linalg.LinAlgError, ValueError):       # a failed Riccati solve: no LQGBT row (reported absent)
+        variants = []
+    for v in variants:
+        j = quadratic_cost(s, v["controller"], row, theta_weight, input_weight)
         if best is None or j < best[0]:
-            best = (j, noise, c)
+            best = (j, v["noise"], v["controller"])
     if best is not None:
         cands.append((f"LQGBT order {order} (pyMOR, noise scale {best[1]:g}), not passive", "lqgbt", best[2]))
     rows = []

@@ -1,0 +1,97 @@
+"""Regenerate docs/claims.json: the figures that README.md, docs/theory.md and docs/sweeps.md quote.
+
+Each claim names the document, the quoted text (formatted here from the measured value) and how it was
+measured; tests/unit/test_docs_numbers.py checks that every quote appears verbatim in its document, so
+a document that quotes another figure, or a regenerated figure the documents do not quote, fails.
+
+Run: python benchmarks/docs_claims.py [--skip-runs]   (--skip-runs keeps the co-simulation figures of the
+existing file; the runs take about a minute: the shipped closed loop with jacobi at 10 ms and 5 ms).
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+OUT = os.path.join(ROOT, "docs", "claims.json")
+
+
+def e2(x):
+    """Two significant digits in the docs' style: 7.4e-4."""
+    m, ex = f"{x:.1e}".split("e")
+    return f"{m}e{int(ex)}"
+
+
+def jacobi_run(h):
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "orchestrator", "run", os.path.join(ROOT, "scenarios", "closed_loop_step.toml"),
+               "--algorithm", "jacobi", "--step-size", str(h), "--out", tmp, "--quiet"]
+        r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+        if not os.path.exists(os.path.join(tmp, "energy.json")):
+            raise SystemExit(f"{' '.join(cmd)} failed: {r.stderr[-2000:]}")
+        with open(os.path.join(tmp, "energy.json")) as f:
+            e = json.load(f)
+        with open(os.path.join(tmp, "summary.json")) as f:
+            s = json.load(f)
+    return {"bond_energy": float(sum(e["bonds"].values())), "total_residual": float(e["total_residual"]),
+            "energy_scale": float(e["energy_scale"]), "status": e["status"], "summary": s}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--skip-runs", action="store_true")
+    a = ap.parse_args()
+    from fmus.controller.design import closed_loop, design_reduced_controller
+    from fmus.parameters import PlantParameters
+    from fmus.plant import assemble_plant
+
+    old = {}
+    if os.path.exists(OUT):
+        with open(OUT) as f:
+            old = json.load(f).get("measured", {})
+    measured = dict(old)
+    if not a.skip_runs:
+        for h in (0.01, 0.005):
+            measured[f"jacobi_{h:g}"] = jacobi_run(h)
+    # the unenforced reduced controller on its own reduced model, and its Rc
+    for N in (10, 20, 50):
+        d = design_reduced_controller(assemble_plant(PlantParameters(N=N)), full_checks=False)
+        raw = d.reduced.controller
+        lam = np.linalg.eigvals(closed_loop(d.reduced_plant, raw).A)
+        measured[f"unenforced_N{N}"] = {"reduced_loop_max_real_part": float(lam.real.max()),
+                                        "Rc_min_eig": float(np.linalg.eigvalsh(d.reduced.Rc_raw)[0]),
+                                        "Rc_rank_after_enforcement": int(np.linalg.matrix_rank(d.controller.R, tol=1e-10))}
+    with open(os.path.join(ROOT, "docs", "design_report.json")) as f:
+        rep = json.load(f)
+    mg = rep["margins_default"]
+    j10, j5 = measured["jacobi_0.01"], measured["jacobi_0.005"]
+    u = {N: measured[f"unenforced_N{N}"] for N in (10, 20, 50)}
+    dm = lambda N, key: mg[str(N)][key]["delay_margin"]
+    claims = [
+        ("docs/theory.md", f"the bonds create {e2(j10['bond_energy'])} J", "jacobi, h = 10 ms, closed loop, 100 s"),
+        ("docs/theory.md", f"the bonds create {e2(j5['bond_energy'])} J at 5 ms", "jacobi, h = 5 ms"),
+        ("README.md", f"creates {e2(j10['bond_energy'])} J at h = 10 ms", "jacobi, h = 10 ms"),
+        ("docs/theory.md", f"{dm(10, 'design') * 1e3:.3g} ms", "delay margin of the default, N = 10"),
+        ("docs/theory.md", f"{dm(10, 'refined') * 1e3:.3g} ms on the N = 40 plant", "delay margin, N = 40 plant"),
+        ("docs/theory.md", f"max Re {u[20]['reduced_loop_max_real_part']:+.2g}", "unenforced loop, N = 20"),
+        ("docs/theory.md", f"rank {u[10]['Rc_rank_after_enforcement']}", "rank of Rc after enforcement, N = 10"),
+        ("docs/theory.md", f"{e2(mg['200']['design']['decay_rate'])} 1/s at N = 200", "decay rate, N = 200"),
+        ("docs/theory.md", f"{e2(mg['10']['design']['decay_rate'])} 1/s at N = 10", "decay rate, N = 10"),
+        ("docs/sweeps.md", f"min eig Rc = {u[10]['Rc_min_eig']:.3f}", "unenforced Rc, N = 10"),
+        ("README.md", f"{dm(10, 'design') * 1e3:.3g} ms", "delay margin of the default, N = 10"),
+    ]
+    doc = {"generated_by": "python benchmarks/docs_claims.py", "measured": measured,
+           "claims": [{"doc": d, "quote": q, "what": w} for d, q, w in claims]}
+    with open(OUT, "w") as f:
+        json.dump(doc, f, indent=1)
+    for d, q, w in claims:
+        print(f"{d}: {q!r}  ({w})")
+
+
+if __name__ == "__main__":
+    main()
