@@ -506,14 +506,24 @@ def robustness_sections(Ns, plants, designs, docs_dir):
     for line in verdict["lines"]:
         lead.append(f"* **A baseline wins:** {line} (section [Baselines](#baselines-n--{Ns[0]}-refined-plant-n--"
                     f"{4 * Ns[0]})).")
+    names = {"tail_ratio": "tail ratio", "settling_5": "5 % settling", "settling_2": "2 % settling",
+             "peak": "peak", "cost": "cost", "delay_margin": "delay margin on the design mesh",
+             "delay_margin_refined": "delay margin on the refined plant", "disk_margin": "disk margin"}
+    lead.append("* Best candidate on each figure: " + "; ".join(f"{names[k]}: {v}" for k, v in verdict["best"].items())
+                + ".")
+    dm_def = brows[0]["margins"]["design"]["delay_margin"], brows[0]["margins"]["refined"]["delay_margin"]
+    st = [r for r in brows if r["kind"] == "static" and "150" in r["label"]][0]
+    dm_st = st["margins"]["design"]["delay_margin"], st["margins"]["refined"]["delay_margin"]
+    J["lead"] = {"delay_ratio_static_design": dm_st[0] / dm_def[0], "delay_ratio_static_refined": dm_st[1] / dm_def[1]}
     lead.append("* The project default stays the paper's synthesis (`--synthesis paper`): it is what this suite "
                 "reproduces, and every closed-loop figure of the README, docs/coupling.md, docs/native.md and "
                 "docs/sweeps.md is measured with it. The table does not support it as the best controller for this "
-                "plant: the positive-real LQG (`--synthesis pr-lqg`, passive by construction, no enforcement) "
-                "settles faster at a larger delay margin, and static collocated rate feedback (`--synthesis static "
-                "--static-gain 150`) has 10x to 30x the delay margin, infinite per-channel gain margins and the best "
-                "step figures. Changing the default would regenerate all of those figures; that is left to a "
-                "separate change, and the choice is the user's with the options above.")
+                "plant: the positive-real LQG (`--synthesis pr-lqg`, passive by construction, no enforcement) and "
+                "static collocated rate feedback (`--synthesis static --static-gain 150`) beat it on most figures; "
+                f"the static feedback has {dm_st[0] / dm_def[0]:.2g}x its delay margin on the design mesh and "
+                f"{dm_st[1] / dm_def[1]:.2g}x on the refined plant. Changing the default would regenerate all of "
+                "those figures; that is left to a separate change, and the choice is the user's with the options "
+                "above.")
     ok10 = [r["label"] for r in brows if r["margins"]["refined"].get("delay_margin") is None
             or r["margins"]["refined"]["delay_margin"] >= 0.01]
     lead.append(f"* On the refined plant (N = {4 * Ns[0]}) the candidates whose input delay margin covers the 10 ms "

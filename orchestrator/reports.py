@@ -296,7 +296,7 @@ def format_design_report(report: dict) -> str:
     if report["characteristic_values"]:
         lines.append("  characteristic values: " + ", ".join(f"{x:.4g}" for x in report["characteristic_values"][:8])
                      + " ...")
-    if report["reduction_info"]:
+    if report["reduction_info"] and "seed" in report["reduction_info"]:
         ri = report["reduction_info"]
         lines.append(f"  pH-IRKA: seed {ri['seed']}, {ri['iterations']} iterations, converged {ri['converged']}")
     lines.append(f"  passive: {c['passive']} (min eig Rc {c['Rc_min_eig']:.3e}, before enforcement "

@@ -361,6 +361,7 @@ def loop_margins(plant, controller, *, grid=None, closed_loop_eigenvalues=None) 
     # ---- passivity index of the controller
     KwH = np.conj(np.swapaxes(Kw, 1, 2))
     nu = float(np.linalg.eigvalsh(0.5 * (Kw + KwH))[:, 0].min())
+    nu = min(nu, float(np.linalg.eigvalsh(0.5 * (K.D + K.D.T))[0]))    # w -> inf: K -> D
     try:
         Ki = np.linalg.inv(Kw)
         rho = float(np.linalg.eigvalsh(0.5 * (Ki + np.conj(np.swapaxes(Ki, 1, 2))))[:, 0].min())

@@ -152,3 +152,29 @@ def test_pr_lqg_passive_by_construction_and_stabilising(N):
     assert np.linalg.eigvalsh(0.5 * (M + M.T))[0] >= -1e-10 * np.abs(M).max()
     np.testing.assert_allclose(c.B.T @ c.Q, d.reduced.K, rtol=1e-9, atol=1e-12 * np.abs(d.reduced.K).max())
     assert d.closed_loop_max_real_part < 0
+
+
+def test_design_cli_reports_margins_and_builds_static_and_pr_lqg_controllers(tmp_path, capsys):
+    import json
+
+    from fmus.controller.model import load_controller
+    from orchestrator.cli import main
+
+    assert main(["design", "--json", "--synthesis", "pr-lqg", "--passivity", "check"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["synthesis"] == "pr-lqg" and rep["controller"]["passivity_enforced"] is False
+    mg = rep["margins"]
+    assert mg["design"]["N"] == 10 and mg["refined"]["N"] == 40
+    for key in ("delay_margin", "gain_margins", "simultaneous_gain_margin", "disk_margin", "decay_rate",
+                "passivity_index"):
+        assert key in mg["design"] and key in mg["refined"]
+    out = tmp_path / "static"
+    assert main(["design", "--synthesis", "static", "--static-gain", "150", "--baselines", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.splitlines()[0].startswith("BASELINE WINS") or "static collocated rate feedback" in text.splitlines()[0]
+    assert (out / "baselines.png").stat().st_size > 10_000
+    ctrl, params, d = load_controller(out / "controller.json")
+    assert d["design"]["synthesis"] == "static" and ctrl.nstates == 3
+    with pytest.raises(SystemExit):                 # argparse: one line naming the option and its range
+        main(["design", "--synthesis", "static", "--static-gain", "-1"])
+    assert "--static-gain" in capsys.readouterr().err
