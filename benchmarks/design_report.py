@@ -51,8 +51,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="docs/design_report.md")
     ap.add_argument("--quick", action="store_true", help="N = 10, 20 only (for a smoke test of the script)")
+    ap.add_argument("--ns", type=int, nargs="+", default=None, metavar="N",
+                    help=f"meshes of the report (default {' '.join(map(str, NS))}; the first must be 10)")
     a = ap.parse_args()
-    Ns = [10, 20] if a.quick else NS
+    Ns = [10, 20] if a.quick else (sorted(a.ns) if a.ns else NS)
     t_start = time.perf_counter()
     plants = {N: assemble_plant(PlantParameters(N=N)) for N in Ns}
     S = []     # sections

@@ -30,13 +30,15 @@ def e2(x):
 def jacobi_run(h):
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "orchestrator", "run", os.path.join(ROOT, "scenarios", "closed_loop_step.toml"),
-               "--algorithm", "jacobi", "--step-size", str(h), "--out", tmp, "--quiet"]
+               "--algorithm", "jacobi", "--step-size", str(h), "--out", os.path.join(tmp, "run"), "--quiet",
+               "--fmu-dir", os.path.join(tmp, "fmus")]
         r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-        if not os.path.exists(os.path.join(tmp, "energy.json")):
+        run = os.path.join(tmp, "run")
+        if not os.path.exists(os.path.join(run, "energy.json")):
             raise SystemExit(f"{' '.join(cmd)} failed: {r.stderr[-2000:]}")
-        with open(os.path.join(tmp, "energy.json")) as f:
+        with open(os.path.join(run, "energy.json")) as f:
             e = json.load(f)
-        with open(os.path.join(tmp, "summary.json")) as f:
+        with open(os.path.join(run, "summary.json")) as f:
             s = json.load(f)
     return {"bond_energy": float(sum(e["bonds"].values())), "total_residual": float(e["total_residual"]),
             "energy_scale": float(e["energy_scale"]), "status": e["status"], "summary": s}
@@ -66,12 +68,19 @@ def main():
         measured[f"unenforced_N{N}"] = {"reduced_loop_max_real_part": float(lam.real.max()),
                                         "Rc_min_eig": float(np.linalg.eigvalsh(d.reduced.Rc_raw)[0]),
                                         "Rc_rank_after_enforcement": int(np.linalg.matrix_rank(d.controller.R, tol=1e-10))}
-    with open(os.path.join(ROOT, "docs", "design_report.json")) as f:
+    rep_path = os.path.join(ROOT, "docs", "design_report.json")
+    if not os.path.exists(rep_path):
+        with open(OUT, "w") as f:
+            json.dump({"generated_by": "python benchmarks/docs_claims.py", "measured": measured, "claims": []}, f, indent=1)
+        raise SystemExit(f"{rep_path} is missing: run benchmarks/design_report.py first, then this script with "
+                         "--skip-runs (the measured runs are kept in docs/claims.json)")
+    with open(rep_path) as f:
         rep = json.load(f)
     mg = rep["margins_default"]
     j10, j5 = measured["jacobi_0.01"], measured["jacobi_0.005"]
     u = {N: measured[f"unenforced_N{N}"] for N in (10, 20, 50)}
     dm = lambda N, key: mg[str(N)][key]["delay_margin"]
+    nmax = str(max(int(n) for n in mg if "skipped" not in mg[n]["design"]))
     claims = [
         ("docs/theory.md", f"the bonds create {e2(j10['bond_energy'])} J", "jacobi, h = 10 ms, closed loop, 100 s"),
         ("docs/theory.md", f"the bonds create {e2(j5['bond_energy'])} J at 5 ms", "jacobi, h = 5 ms"),
@@ -80,7 +89,7 @@ def main():
         ("docs/theory.md", f"{dm(10, 'refined') * 1e3:.3g} ms on the N = 40 plant", "delay margin, N = 40 plant"),
         ("docs/theory.md", f"max Re {u[20]['reduced_loop_max_real_part']:+.2g}", "unenforced loop, N = 20"),
         ("docs/theory.md", f"rank {u[10]['Rc_rank_after_enforcement']}", "rank of Rc after enforcement, N = 10"),
-        ("docs/theory.md", f"{e2(mg['200']['design']['decay_rate'])} 1/s at N = 200", "decay rate, N = 200"),
+        ("docs/theory.md", f"{e2(mg[nmax]['design']['decay_rate'])} 1/s at N = {nmax}", "decay rate, finest mesh"),
         ("docs/theory.md", f"{e2(mg['10']['design']['decay_rate'])} 1/s at N = 10", "decay rate, N = 10"),
         ("docs/sweeps.md", f"min eig Rc = {u[10]['Rc_min_eig']:.3f}", "unenforced Rc, N = 10"),
         ("README.md", f"{dm(10, 'design') * 1e3:.3g} ms", "delay margin of the default, N = 10"),
