@@ -5,7 +5,7 @@ measured; tests/unit/test_docs_numbers.py checks that every quote appears verbat
 a document that quotes another figure, or a regenerated figure the documents do not quote, fails.
 
 Run: python benchmarks/docs_claims.py [--skip-runs]   (--skip-runs keeps the co-simulation figures of the
-existing file; the runs take about a minute: the shipped closed loop with jacobi at 10 ms and 5 ms).
+existing file; the run takes about half a minute: the shipped closed loop with jacobi at 10 ms).
 """
 import argparse
 import json
@@ -25,6 +25,15 @@ def e2(x):
     """Two significant digits in the docs' style: 7.4e-4."""
     m, ex = f"{x:.1e}".split("e")
     return f"{m}e{int(ex)}"
+
+
+def read_run(run):
+    with open(os.path.join(run, "energy.json")) as f:
+        e = json.load(f)
+    with open(os.path.join(run, "summary.json")) as f:
+        s = json.load(f)
+    return {"bond_energy": float(sum(e["bonds"].values())), "total_residual": float(e["total_residual"]),
+            "energy_scale": float(e["energy_scale"]), "status": e["status"], "summary": s}
 
 
 def jacobi_run(h):
@@ -47,6 +56,9 @@ def jacobi_run(h):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--skip-runs", action="store_true")
+    ap.add_argument("--jacobi-run", metavar="DIR", default=None,
+                    help="use the output folder of an existing `run scenarios/closed_loop_step.toml --algorithm "
+                         "jacobi` (10 ms) instead of running it")
     a = ap.parse_args()
     from fmus.controller.design import closed_loop, design_reduced_controller
     from fmus.parameters import PlantParameters
@@ -57,9 +69,10 @@ def main():
         with open(OUT) as f:
             old = json.load(f).get("measured", {})
     measured = dict(old)
-    if not a.skip_runs:
-        for h in (0.01, 0.005):
-            measured[f"jacobi_{h:g}"] = jacobi_run(h)
+    if a.jacobi_run:
+        measured["jacobi_0.01"] = dict(read_run(a.jacobi_run), source=f"run folder {a.jacobi_run}")
+    elif not a.skip_runs:
+        measured["jacobi_0.01"] = jacobi_run(0.01)
     # the unenforced reduced controller on its own reduced model, and its Rc
     for N in (10, 20, 50):
         d = design_reduced_controller(assemble_plant(PlantParameters(N=N)), full_checks=False)
@@ -77,13 +90,12 @@ def main():
     with open(rep_path) as f:
         rep = json.load(f)
     mg = rep["margins_default"]
-    j10, j5 = measured["jacobi_0.01"], measured["jacobi_0.005"]
+    j10 = measured["jacobi_0.01"]
     u = {N: measured[f"unenforced_N{N}"] for N in (10, 20, 50)}
     dm = lambda N, key: mg[str(N)][key]["delay_margin"]
     nmax = str(max(int(n) for n in mg if "skipped" not in mg[n]["design"]))
     claims = [
         ("docs/theory.md", f"the bonds create {e2(j10['bond_energy'])} J", "jacobi, h = 10 ms, closed loop, 100 s"),
-        ("docs/theory.md", f"the bonds create {e2(j5['bond_energy'])} J at 5 ms", "jacobi, h = 5 ms"),
         ("README.md", f"creates {e2(j10['bond_energy'])} J at h = 10 ms", "jacobi, h = 10 ms"),
         ("docs/theory.md", f"{dm(10, 'design') * 1e3:.3g} ms", "delay margin of the default, N = 10"),
         ("docs/theory.md", f"{dm(10, 'refined') * 1e3:.3g} ms on the N = 40 plant", "delay margin, N = 40 plant"),
