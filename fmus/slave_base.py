@@ -241,6 +241,10 @@ class PortHamiltonianSlave(Fmi2Slave):
         self._initialize_model()
         self._set_state(STEP_MODE)
 
+    def last_successful_time(self) -> float:
+        """``fmi2GetRealStatus(fmi2LastSuccessfulTime)``: the unit's time after its last completed step."""
+        return float(self.time)
+
     def terminate(self):
         if self._fmi_state == TERMINATED:
             return self._refuse("fmi2Terminate called twice")

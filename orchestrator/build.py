@@ -36,6 +36,7 @@ import sys
 import tempfile
 import zipfile
 from pathlib import Path
+from xml.etree import ElementTree as ET
 
 import fmus
 from fmus.parameters import PlantParameters
@@ -81,7 +82,7 @@ def _source_hash() -> str:
     from . import fmu_metadata
 
     h = hashlib.sha256()
-    for path in sorted(FMUS_DIR.rglob("*.py")):
+    for path in sorted([*FMUS_DIR.rglob("*.py"), *FMUS_DIR.rglob("*.c"), *FMUS_DIR.rglob("*.h")]):
         h.update(str(path.relative_to(FMUS_DIR)).encode())
         h.update(path.read_bytes())
     for path in (Path(__file__), Path(fmu_metadata.__file__)):
@@ -137,15 +138,18 @@ def build_inputs_digest(name: str, params: PlantParameters, design: dict | None 
                         extra: dict | None = None) -> str:
     """SHA-256 (hex) of everything FMU ``name`` is built from.
 
-    The source of :mod:`fmus`, of the builder and of :mod:`orchestrator.fmu_metadata`, the licence,
-    the default experiment and pythonfmu's version (:func:`_source_hash`), the FMU name,
+    The source of :mod:`fmus` (Python and C), of the builder and of :mod:`orchestrator.fmu_metadata`
+    (the metadata), the licence, the default experiment and pythonfmu's version (:func:`_source_hash`),
+    the backend, the interpreter the FMU will need (:func:`python_environment`), the FMU name,
     the plant parameters and, for the controller, the design settings ``design``
     (order, weights, passivity, ...); ``extra`` holds further build options (e.g. the
     backend). Two builds with the same digest produce equivalent FMUs; this is the
     content of ``NAME.fmu.build-hash``.
     """
-    key = {"name": name, "parameters": params.to_dict(), "fingerprint": params.fingerprint(),
-           "fmus_version": fmus.__version__}
+    env = python_environment()
+    key = {"name": name, "backend": "pythonfmu", "parameters": params.to_dict(), "fingerprint": params.fingerprint(),
+           "fmus_version": fmus.__version__,
+           "python": {k: env[k] for k in ("version", "executable", "libpython")}}
     if name == "Controller":
         key["design"] = dict(design or {})
     if extra:
@@ -198,29 +202,90 @@ def _entry_script(name: str) -> tuple:
     module, cls = FMU_CLASSES[name]
     ident = MODEL_IDENTIFIERS[name]
     stem = "".join("_" + c.lower() if c.isupper() else c for c in ident).lstrip("_")
-    import pythonfmu
-    repair = ("repair_pythonfmu_instantiate(globals())\n"
-              if pythonfmu.__version__.startswith("0.7") else "")
-    text = (f'"""pythonfmu entry of the {ident} FMU ({name}.fmu), written by orchestrator/build.py.\n\n'
-            f"The unit is {module}.{cls}. pythonfmu re-executes this file at every fmi2Instantiate, so it\n"
-            'defines no class and repairs the side effects of that (see fmu_bootstrap.py)."""\n'
-            "from fmu_bootstrap import repair_pythonfmu_instantiate, use_bundled_fmus\n"
+    text = (f'"""Entry module of the {ident} FMU ({name}.fmu), written by orchestrator/build.py.\n\n'
+            f"The unit is {module}.{cls}; the FMU's runtime (fmus/pyruntime/python_unit.c) imports this\n"
+            'module once per process through fmu_bootstrap.create()."""\n'
+            "from fmu_bootstrap import use_bundled_fmus\n"
             "use_bundled_fmus(__file__)\n"
-            f"{repair}"
             f"from {module} import {cls}  # noqa: E402,F401\n")
     return stem, text
 
 
-def _finalize_fmu(path: Path, name: str, info: dict) -> None:
-    """Rewrite the FMU at ``path`` with the final model description, documentation and licence."""
+#: the C runtime of the pythonfmu backend's FMUs (replaces pythonfmu's export library, see its header)
+PY_RUNTIME_SOURCE = FMUS_DIR / "pyruntime" / "python_unit.c"
+
+
+def python_environment() -> dict:
+    """The interpreter and environment an FMU built now needs (recorded in ``resources/fmu_runtime.txt``).
+
+    ``libpython`` is the shared library of this interpreter (empty for a statically linked Python:
+    such an FMU then loads only into a Python host of the same version); ``path`` the ``sys.path``
+    folders that exist (the standard library and the site-packages with numpy and scipy).
+    """
+    import sysconfig
+
+    libdir = sysconfig.get_config_var("LIBDIR") or ""
+    soname = sysconfig.get_config_var("INSTSONAME") or ""
+    lib = ""
+    if sysconfig.get_config_var("Py_ENABLE_SHARED"):
+        for cand in (soname, sysconfig.get_config_var("LDLIBRARY") or ""):
+            if cand and os.path.exists(os.path.join(libdir, cand)):
+                lib = os.path.join(libdir, cand)
+                break
+    # not the current folder nor this source tree: the FMU brings its own copy of fmus
+    skip = {os.path.realpath(os.getcwd()), os.path.realpath(FMUS_DIR.parent)}
+    paths = [p for p in sys.path if p and os.path.isabs(p) and os.path.isdir(p) and os.path.realpath(p) not in skip]
+    return {"version": f"{sys.version_info.major}.{sys.version_info.minor}", "executable": sys.executable,
+            "libpython": lib, "soname": soname if lib else "", "path": list(dict.fromkeys(paths))}
+
+
+def runtime_record(identifier: str, guid: str, env: dict) -> str:
+    """Text of ``resources/fmu_runtime.txt`` (``key=value`` lines; ``path`` repeated)."""
+    lines = ["# read by the FMU's C runtime at fmi2Instantiate (fmus/pyruntime/python_unit.c)",
+             f"identifier={identifier}", f"guid={guid}"]
+    lines += [f"{k}={env[k]}" for k in ("version", "executable", "libpython", "soname")]
+    lines += [f"path={p}" for p in env["path"]]
+    return "\n".join(lines) + "\n"
+
+
+def compile_python_runtime(dest: Path, cc: str | None = None) -> Path:
+    """Compile :data:`PY_RUNTIME_SOURCE` into the shared library ``dest`` (C99, libc and libdl only)."""
+    from fmus.native.generate import compile_flags, fmi_headers_dir
+
+    cc = cc or os.environ.get("CC", "cc")
+    cmd = [cc, *compile_flags(), "-fvisibility=default", "-I", str(fmi_headers_dir()), "-o", str(dest),
+           str(PY_RUNTIME_SOURCE), "-ldl", "-s"]
+    try:
+        r = __import__("subprocess").run(cmd, capture_output=True, text=True)
+    except OSError as exc:
+        raise BuildError(f"the C compiler {cc!r} could not be run ({exc.strerror}); building the FMUs needs a C99 "
+                         "compiler for their runtime (set CC)") from None
+    if r.returncode != 0 or r.stderr.strip():
+        raise BuildError(f"compiling the FMU runtime failed or warned ({' '.join(cmd)}):\n{r.stderr}")
+    return dest
+
+
+def _finalize_fmu(path: Path, name: str, info: dict, runtime: Path, env: dict) -> None:
+    """Rewrite the FMU at ``path``: final model description, our runtime as the only binary, the
+    recorded environment, the runtime's source, documentation and licence."""
+    import pythonfmu
+
     tmp = path.with_name(path.name + ".tmp")
     with zipfile.ZipFile(path) as src:
-        xml = finalize_model_description(src.read("modelDescription.xml"), name, info)
+        root = ET.fromstring(src.read("modelDescription.xml"))
+        root.set("generationTool", f"timoshenko-ph pythonfmu backend (slave API of pythonfmu {pythonfmu.__version__}, "
+                                   "C runtime python_unit.c)")
+        xml = finalize_model_description(ET.tostring(root), name, info)
+        ident = root.find("CoSimulation").get("modelIdentifier")
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as dst:
             dst.writestr("modelDescription.xml", xml)
             for item in src.infolist():
-                if item.filename != "modelDescription.xml" and not item.filename.startswith("documentation/"):
+                if (item.filename != "modelDescription.xml" and not item.filename.startswith("documentation/")
+                        and not item.filename.startswith("binaries/")):
                     dst.writestr(item.filename, src.read(item.filename))
+            dst.write(runtime, f"binaries/linux64/{ident}.so")
+            dst.writestr("resources/fmu_runtime.txt", runtime_record(ident, root.get("guid"), env))
+            dst.writestr("sources/python_unit.c", PY_RUNTIME_SOURCE.read_text())
             dst.writestr("documentation/index.html", documentation_html(xml, name, info))
             dst.writestr("documentation/licenses/LICENSE.txt", license_text())
     os.replace(tmp, path)
@@ -288,55 +353,63 @@ def build_fmus(params: PlantParameters | None = None, order: int = 4, out: str =
               "reduction": reduction, "seed": seed, "allow_failed_checks": bool(allow_failed_checks)}
     controller = None
     results = {}
-    for name in names:
-        info = dict(base_info)
-        digest = build_inputs_digest(name, params, design)
-        fmu_path = out_dir / f"{name}.fmu"
-        problem = "forced (--force)" if force else reuse_problem(fmu_path, digest)
-        if problem is None:
-            results[name] = (str(fmu_path), False)
+    env = python_environment()
+    runtime = None
+    with tempfile.TemporaryDirectory(prefix="fmuruntime_") as runtime_dir:
+        for name in names:
+            info = dict(base_info)
+            digest = build_inputs_digest(name, params, design)
+            fmu_path = out_dir / f"{name}.fmu"
+            problem = "forced (--force)" if force else reuse_problem(fmu_path, digest)
+            if problem is None:
+                results[name] = (str(fmu_path), False)
+                if log:
+                    log(f"{fmu_path}: reused (same build inputs, checksum verified)")
+                continue
+            if name == "Controller":
+                if controller is None:
+                    controller = _design_controller(params, order, state_weight, input_weight, passivity,
+                                                    theta_weight, energy_weight, reduction, seed, allow_failed_checks)
+                info["controller"] = controller
+            with tempfile.TemporaryDirectory(prefix="fmubuild_") as tmp:
+                tmp = Path(tmp)
+                info_path = tmp / "build_info.json"
+                info_path.write_text(json.dumps(info, indent=1))
+                pkg = tmp / "fmus"
+                shutil.copytree(FMUS_DIR, pkg, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+                stem, text = _entry_script(name)
+                script = tmp / "entry" / f"{stem}.py"
+                script.parent.mkdir()
+                script.write_text(text)
+                shutil.copy2(FMUS_DIR / "fmu_bootstrap.py", script.parent / "fmu_bootstrap.py")
+                partial = out_dir / f".{name}.partial.fmu"
+                try:
+                    FmuBuilder.build_FMU(script, dest=partial,
+                                         project_files=[pkg, info_path, script.parent / "fmu_bootstrap.py"],
+                                         canGetAndSetFMUstate=True, canSerializeFMUstate=True)
+                    if runtime is None:
+                        runtime = compile_python_runtime(Path(runtime_dir) / "python_unit.so")
+                    _finalize_fmu(partial, name, info, runtime, env)
+                except MetadataError as exc:
+                    partial.unlink(missing_ok=True)
+                    raise BuildError(f"{name}.fmu: {exc}") from exc
+                except BuildError:
+                    partial.unlink(missing_ok=True)
+                    raise
+                except Exception as exc:  # noqa: BLE001
+                    partial.unlink(missing_ok=True)
+                    raise BuildError(f"pythonfmu failed to build {name}.fmu: {exc}") from exc
+                finally:
+                    # the builder imports the entry script from the temporary folder: forget it
+                    sys.modules.pop(stem, None)
+                    while str(script.parent) in sys.path:
+                        sys.path.remove(str(script.parent))
+                # the build-hash file is the commit marker: removed first, written last
+                Path(str(fmu_path) + BUILD_HASH_SUFFIX).unlink(missing_ok=True)
+                os.replace(partial, fmu_path)
+            Path(str(fmu_path) + CHECKSUM_SUFFIX).write_text(f"{file_sha256(fmu_path)}  {fmu_path.name}\n")
+            Path(str(fmu_path) + BUILD_HASH_SUFFIX).write_text(digest + "\n")
+            results[name] = (str(fmu_path), True)
             if log:
-                log(f"{fmu_path}: reused (same build inputs, checksum verified)")
-            continue
-        if name == "Controller":
-            if controller is None:
-                controller = _design_controller(params, order, state_weight, input_weight, passivity,
-                                                theta_weight, energy_weight, reduction, seed, allow_failed_checks)
-            info["controller"] = controller
-        with tempfile.TemporaryDirectory(prefix="fmubuild_") as tmp:
-            tmp = Path(tmp)
-            info_path = tmp / "build_info.json"
-            info_path.write_text(json.dumps(info, indent=1))
-            pkg = tmp / "fmus"
-            shutil.copytree(FMUS_DIR, pkg, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
-            stem, text = _entry_script(name)
-            script = tmp / "entry" / f"{stem}.py"
-            script.parent.mkdir()
-            script.write_text(text)
-            shutil.copy2(FMUS_DIR / "fmu_bootstrap.py", script.parent / "fmu_bootstrap.py")
-            partial = out_dir / f".{name}.partial.fmu"
-            try:
-                FmuBuilder.build_FMU(script, dest=partial,
-                                     project_files=[pkg, info_path, script.parent / "fmu_bootstrap.py"],
-                                     canGetAndSetFMUstate=True, canSerializeFMUstate=True)
-                _finalize_fmu(partial, name, info)
-            except MetadataError as exc:
-                partial.unlink(missing_ok=True)
-                raise BuildError(f"{name}.fmu: {exc}") from exc
-            except Exception as exc:  # noqa: BLE001
-                partial.unlink(missing_ok=True)
-                raise BuildError(f"pythonfmu failed to build {name}.fmu: {exc}") from exc
-            finally:
-                # the builder imports the entry script from the temporary folder: forget it
-                sys.modules.pop(stem, None)
-                while str(script.parent) in sys.path:
-                    sys.path.remove(str(script.parent))
-            # the build-hash file is the commit marker: removed first, written last
-            Path(str(fmu_path) + BUILD_HASH_SUFFIX).unlink(missing_ok=True)
-            os.replace(partial, fmu_path)
-        Path(str(fmu_path) + CHECKSUM_SUFFIX).write_text(f"{file_sha256(fmu_path)}  {fmu_path.name}\n")
-        Path(str(fmu_path) + BUILD_HASH_SUFFIX).write_text(digest + "\n")
-        results[name] = (str(fmu_path), True)
-        if log:
-            log(f"{fmu_path}: built ({problem})")
+                log(f"{fmu_path}: built ({problem})")
     return results
