@@ -483,11 +483,15 @@ class PortHamiltonianSlave(Fmi2Slave):
         super()._set_fmu_state(state)
         self.time = float(t)
         if x is not None and self._system is None:
-            # state restored into a fresh instance (deserialised): rebuild the model first
+            # state restored into a fresh instance (deserialised): rebuild the model from the restored
+            # parameters, then put back the saved outputs (initialisation wrote the initial ones)
             self._initialize_model()
             if self._system is not None and len(x) != self._system.nstates:
                 return self._refuse(f"fmi2SetFMUstate refused: the state has {len(x)} entries, this unit has "
                                     f"{self._system.nstates} states")
+            for name in self._outputs:
+                if name in state:
+                    setattr(self, name, float(state[name]))
         self._x = None if x is None else np.array(x, dtype=float)
         self.H, self.E_in, self.E_diss = (float(v) for v in energy)
         self.restore_extra_state(extra)

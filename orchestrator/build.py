@@ -41,7 +41,8 @@ from xml.etree import ElementTree as ET
 import fmus
 from fmus.parameters import PlantParameters
 
-from .fmu_metadata import MODEL_IDENTIFIERS, MetadataError, documentation_html, finalize_model_description, license_text
+from .fmu_metadata import (MODEL_IDENTIFIERS, MetadataError, documentation_html, finalize_model_description, license_text,
+                           probe_dependencies, set_model_structure)
 
 __all__ = ["BuildError", "build_fmus", "build_inputs_digest", "reuse_problem", "file_sha256", "FMU_SCRIPTS",
            "FMU_CLASSES", "BUILD_HASH_SUFFIX", "CHECKSUM_SUFFIX", "BACKENDS"]
@@ -265,6 +266,18 @@ def compile_python_runtime(dest: Path, cc: str | None = None) -> Path:
     return dest
 
 
+def unit_dependencies(name: str, info: dict) -> tuple:
+    """(outputs, initial) dependencies of unit ``name`` built with ``info``, probed on its slave class
+    (:func:`orchestrator.fmu_metadata.probe_dependencies`)."""
+    import importlib
+
+    module, cls_name = FMU_CLASSES[name]
+    cls = getattr(importlib.import_module(module), cls_name)
+    with tempfile.TemporaryDirectory(prefix="fmuprobe_") as res:
+        Path(res, "build_info.json").write_text(json.dumps(info))
+        return probe_dependencies(lambda: cls(instance_name="dependency-probe", resources=res))
+
+
 def _finalize_fmu(path: Path, name: str, info: dict, runtime: Path, env: dict) -> None:
     """Rewrite the FMU at ``path``: final model description, our runtime as the only binary, the
     recorded environment, the runtime's source, documentation and licence."""
@@ -273,6 +286,7 @@ def _finalize_fmu(path: Path, name: str, info: dict, runtime: Path, env: dict) -
     tmp = path.with_name(path.name + ".tmp")
     with zipfile.ZipFile(path) as src:
         root = ET.fromstring(src.read("modelDescription.xml"))
+        set_model_structure(root, *unit_dependencies(name, info))
         root.set("generationTool", f"timoshenko-ph pythonfmu backend (slave API of pythonfmu {pythonfmu.__version__}, "
                                    "C runtime python_unit.c)")
         xml = finalize_model_description(ET.tostring(root), name, info)

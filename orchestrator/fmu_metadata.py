@@ -33,7 +33,8 @@ import fmus
 from fmus.slave_base import DEFAULT_EXPERIMENT
 
 __all__ = ["MetadataError", "SI_UNITS", "LOG_CATEGORIES", "MODEL_IDENTIFIERS", "default_experiment",
-           "finalize_model_description", "documentation_html", "license_text", "unit_in_description", "unit_kind"]
+           "finalize_model_description", "documentation_html", "license_text", "unit_in_description", "unit_kind",
+           "probe_dependencies", "set_model_structure", "read_model_structure"]
 
 ROOT = Path(fmus.__file__).resolve().parent.parent
 SCENARIO = ROOT / "scenarios" / "closed_loop_step.toml"
@@ -316,3 +317,111 @@ outputs bit for bit.</li>
 </ul>
 </body></html>
 """
+
+
+# --------------------------------------------------------------------------- model structure
+def _perturbed(value, up: bool = False):
+    """A nearby value of a parameter or input (a different float or integer of the same type)."""
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, int):
+        return value + 1
+    return value * (1.0 + (1e-3 if up else -1e-3)) if value != 0.0 else 1e-3
+
+
+def probe_dependencies(make_slave) -> tuple:
+    """The true ``<Outputs>`` and ``<InitialUnknowns>`` dependencies of a unit, probed on the model itself.
+
+    ``make_slave()`` returns a fresh, instantiated slave of the unit (the class the FMU runs, with the
+    FMU's build info). From one base point (every initial-condition parameter and input at a random
+    non-zero value, the plant as built) each known -- every parameter and input -- is perturbed in
+    turn in a fresh slave; an output depends on the known whose perturbation changes its value
+
+    * at the end of initialisation (``InitialUnknowns``), or
+    * when the known is set in step mode without a step (``Outputs``: direct feedthrough).
+
+    Returns
+    -------
+    (outputs, initial) : tuple of dict
+        output name -> sorted list of the names it depends on.
+    """
+    import numpy as np
+
+    probe = make_slave()
+    outputs = list(probe._outputs)
+    knowns = [n for n in probe._parameters] + list(probe._inputs)
+    ics = [p for p in probe._parameters if isinstance(getattr(probe, p), float) and not _is_plant_parameter(p)]
+    rng = np.random.default_rng(17)
+    base = {n: 0.5 + float(rng.random()) for n in ics + list(probe._inputs)}
+    base = {n: v * 1e-3 if n in ics else v for n, v in base.items()}   # small initial shapes: valid states
+
+    def initial(perturb=None, up=False):
+        s = make_slave()
+        for n, v in base.items():
+            setattr(s, n, v)
+        if perturb is not None:
+            setattr(s, perturb, _perturbed(getattr(s, perturb), up))
+        s.enter_initialization_mode()
+        s.exit_initialization_mode()
+        if s._init_error:
+            if perturb is not None and not up:   # e.g. L below the end of the last actuator: perturb upwards
+                return initial(perturb, up=True)
+            raise MetadataError(f"{probe.modelName}: the model does not initialise at the probe point "
+                                f"(perturbing {perturb}): {s._init_error}")
+        return s, [float(getattr(s, o)) for o in outputs]
+
+    s0, y0 = initial()
+    init_deps = {o: [] for o in outputs}
+    for k in knowns:
+        _, y = initial(k)
+        for o, a, b in zip(outputs, y0, y):
+            if a != b:
+                init_deps[o].append(k)
+    out_deps = {o: [] for o in outputs}
+    for k in probe._inputs:
+        s, y = initial()
+        setattr(s, k, _perturbed(getattr(s, k)))   # set in step mode (fmi2SetReal), no step
+        for o, a in zip(outputs, y):
+            if float(getattr(s, o)) != a:
+                out_deps[o].append(k)
+    return out_deps, init_deps
+
+
+def _is_plant_parameter(name: str) -> bool:
+    from fmus.parameters import PARAMETER_INFO
+
+    return name in PARAMETER_INFO or name == "N" or re.fullmatch(r"act_\d+_[ab]", name) is not None
+
+
+def set_model_structure(root, outputs: dict, initial: dict) -> None:
+    """Replace ``<ModelStructure>`` of model description ``root`` (ElementTree) with these dependencies
+    (output name -> names of the inputs and parameters it depends on; indices are 1-based positions in
+    ``<ModelVariables>``). A dependency on a variable that is not an input or parameter is dropped."""
+    svs = list(root.find("ModelVariables"))
+    index = {sv.get("name"): i for i, sv in enumerate(svs, start=1)}
+    known = {sv.get("name") for sv in svs if sv.get("causality") in ("input", "parameter")}
+    old = root.find("ModelStructure")
+    if old is not None:
+        root.remove(old)
+    ms = ET.SubElement(root, "ModelStructure")
+    for tag, deps in (("Outputs", outputs), ("InitialUnknowns", initial)):
+        el = ET.SubElement(ms, tag)
+        for name in sorted(deps, key=index.get):
+            ids = sorted(index[d] for d in deps[name] if d in known)
+            ET.SubElement(el, "Unknown", {"index": str(index[name]), "dependencies": " ".join(map(str, ids))})
+
+
+def read_model_structure(xml_text) -> tuple:
+    """(outputs, initial): output name -> list of names it depends on, or None for "depends on all"
+    (no ``dependencies`` attribute), read from the XML itself (fmpy maps both to an empty list)."""
+    root = ET.fromstring(xml_text)
+    svs = list(root.find("ModelVariables"))
+    out = []
+    for tag in ("Outputs", "InitialUnknowns"):
+        d = {}
+        for u in root.find("ModelStructure").find(tag) if root.find("ModelStructure").find(tag) is not None else ():
+            name = svs[int(u.get("index")) - 1].get("name")
+            deps = u.get("dependencies")
+            d[name] = None if deps is None else [svs[int(i) - 1].get("name") for i in deps.split()]
+        out.append(d)
+    return tuple(out)
