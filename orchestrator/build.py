@@ -45,7 +45,7 @@ from .fmu_metadata import (MODEL_IDENTIFIERS, MetadataError, documentation_html,
                            probe_dependencies, set_model_structure)
 
 __all__ = ["BuildError", "build_fmus", "build_inputs_digest", "reuse_problem", "file_sha256", "FMU_SCRIPTS",
-           "FMU_CLASSES", "BUILD_HASH_SUFFIX", "CHECKSUM_SUFFIX", "BACKENDS"]
+           "FMU_CLASSES", "BUILD_HASH_SUFFIX", "CHECKSUM_SUFFIX", "BACKENDS", "fmu_backend", "default_fmu_dir"]
 
 #: FMU backends: pythonfmu (the reference, needs Python with numpy/scipy on the host) and native (compiled C)
 BACKENDS = ("pythonfmu", "native")
@@ -156,6 +156,26 @@ def build_inputs_digest(name: str, params: PlantParameters, design: dict | None 
     if extra:
         key["extra"] = dict(extra)
     return hashlib.sha256((_source_hash() + json.dumps(key, sort_keys=True, default=repr)).encode()).hexdigest()
+
+
+def fmu_backend(path):
+    """The backend an FMU of this suite was built with (``"pythonfmu"`` or ``"native"``), from its
+    model description's ``generationTool``; None for an FMU that is not ours or not readable."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            tool = ET.fromstring(z.read("modelDescription.xml")).get("generationTool", "")
+    except (OSError, KeyError, zipfile.BadZipFile, ET.ParseError):
+        return None
+    if "native backend" in tool:
+        return "native"
+    if "pythonfmu backend" in tool or tool.startswith("PythonFMU"):
+        return "pythonfmu"
+    return None
+
+
+def default_fmu_dir(backend: str) -> str:
+    """The default build folder of a backend: ``build/fmus`` (pythonfmu), ``build/fmus-native``."""
+    return os.path.join("build", "fmus" if backend == "pythonfmu" else f"fmus-{backend}")
 
 
 def file_sha256(path) -> str:

@@ -187,7 +187,10 @@ def cmd_build(args) -> int:
 
     from .lifecycle import check_output_dir
 
+    from .build import default_fmu_dir
+
     params = _params(args, check_order=True)
+    args.out = args.out or default_fmu_dir(args.backend)
     check_output_dir(args.out, "--out", create=True)
     build_fmus(params, args.order, args.out, force=args.force, seed=args.seed,
                allow_failed_checks=args.allow_failed_checks, log=print, backend=args.backend,
@@ -295,12 +298,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_design)
 
     p = sub.add_parser("build", help="build the FMUs",
-                       description="Write Beam.fmu, BeamClamped.fmu, Object.fmu and Controller.fmu (pythonfmu), "
+                       description="Write Beam.fmu, BeamClamped.fmu, Object.fmu and Controller.fmu (pythonfmu, or --backend native), "
                                    "rebuilding only what changed. The controller is designed for exactly these "
                                    "plant parameters; every FMU records them and their fingerprint.")
     _add_plant_options(p)
     design_options(p)
-    p.add_argument("--out", default="build/fmus", metavar="DIR", help="output folder (default build/fmus)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="output folder (default build/fmus for pythonfmu, build/fmus-native for native)")
     p.add_argument("--force", action="store_true", help="rebuild even if up to date")
     p.add_argument("--backend", choices=("pythonfmu", "native"), default="pythonfmu",
                    help="pythonfmu (reference; needs Python with numpy and scipy on the host) or native (compiled C, "
@@ -319,9 +323,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop time in s (default: the scenario's)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default results/<scenario name>)")
     p.add_argument("--fmu-dir", default=None, metavar="DIR",
-                   help="where the FMUs are (default build/fmus, built if missing)")
+                   help="where the FMUs are (default build/fmus, build/fmus-native for the native backend; built if "
+                        "missing); FMUs of the other backend there are refused")
+    p.add_argument("--backend", choices=("pythonfmu", "native"), default=None,
+                   help="FMU backend for a scenario whose [build] names none (default pythonfmu); a scenario's own "
+                        "backend is never overridden")
     p.add_argument("--rebuild", action="store_true",
-                   help="replace FMUs in the FMU folder that were built from other inputs (otherwise refused)")
+                   help="replace FMUs in the FMU folder that were built from other inputs or with the other backend "
+                        "(otherwise refused)")
     p.add_argument("--max-steps", type=_positive("--max-steps"), default=DEFAULT_MAX_STEPS, metavar="N",
                    help=f"refuse runs of more macro steps (default {DEFAULT_MAX_STEPS:.0e})")
     p.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
@@ -369,9 +378,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "export warns.")
     p.add_argument("scenario")
     p.add_argument("--out", required=True, metavar="FILE.ssp", help="archive to write")
-    p.add_argument("--fmu-dir", default=None, metavar="DIR", help="where the FMUs are (default build/fmus)")
+    p.add_argument("--fmu-dir", default=None, metavar="DIR",
+                   help="where the FMUs are (default build/fmus, build/fmus-native for a native scenario); FMUs of "
+                        "the other backend there are refused")
     p.add_argument("--rebuild", action="store_true",
-                   help="replace FMUs in the FMU folder that were built from other inputs (otherwise refused)")
+                   help="replace FMUs in the FMU folder that were built from other inputs or with the other backend "
+                        "(otherwise refused)")
     p.add_argument("--step-size", type=_positive("--step-size"), default=None, metavar="h",
                    help="fixed step of the default experiment for libcosim's fixed-step algorithm (default: the step "
                         "the suite verified for this scenario, else the scenario's step with a warning)")

@@ -126,6 +126,24 @@ def _build_settings(spec: SystemSpec):
     return params, design
 
 
+def _backend_conflict(fmu_dir: str, names, backend: str):
+    """One line when FMUs of ``names`` in ``fmu_dir`` were built with another backend than ``backend``."""
+    from .build import fmu_backend
+
+    found = {}
+    for name in names:
+        path = os.path.join(fmu_dir, f"{name}.fmu")
+        if os.path.exists(path):
+            b = fmu_backend(path)
+            if b is not None and b != backend:
+                found.setdefault(b, []).append(f"{name}.fmu")
+    if not found:
+        return None
+    b, files = next(iter(found.items()))
+    return (f"--fmu-dir {fmu_dir} holds {b} FMUs ({', '.join(files)}) but the {backend} backend is asked for; "
+            f"pass --rebuild to replace them with {backend} builds, or choose another --fmu-dir")
+
+
 def _fmu_conflicts(fmu_dir: str, names, params, design) -> list:
     """Why existing FMUs in ``fmu_dir`` were not built from these inputs (empty: none would be replaced)."""
     out = []
@@ -176,7 +194,9 @@ def resolve_fmus(spec: SystemSpec, fmu_dir: str | None = None, build: bool = Tru
         from .build import DESIGN_DEFAULTS
 
         default = params == PlantParameters() and ctrl_params is None and design == dict(DESIGN_DEFAULTS, order=4)
-        top = os.path.join("build", "fmus" if backend == "pythonfmu" else f"fmus-{backend}")
+        from .build import default_fmu_dir
+
+        top = default_fmu_dir(backend)
         fmu_dir = top if default else os.path.join(
             top, f"{params.fingerprint()}_r{design['order']}"
             + (f"_c{ctrl_params.fingerprint()}" if ctrl_params is not None else ""))
@@ -196,6 +216,9 @@ def resolve_fmus(spec: SystemSpec, fmu_dir: str | None = None, build: bool = Tru
         groups = [(params, ours)]
         if ctrl_params is not None and "Controller" in ours:
             groups = [(params, [n for n in ours if n != "Controller"]), (ctrl_params, ["Controller"])]
+        mixed = None if rebuild else _backend_conflict(fmu_dir, ours, backend)
+        if mixed:
+            raise FmuDirConflict(mixed)
         conflicts = [] if rebuild else [c for gp, names in groups for c in _fmu_conflicts(fmu_dir, names, gp, design)]
         if conflicts:
             raise FmuDirConflict(f"--fmu-dir {fmu_dir}: " + "; ".join(conflicts)

@@ -125,9 +125,22 @@ def _report(spec, out: str, res, algorithm: str, h: float, figures: list, variab
         print("  energy watchdog off: the coupling's energy was not checked")
 
 
+def apply_backend(spec, backend) -> None:
+    """``--backend``: the FMU backend of a scenario that names none; a scenario's own ``[build] backend``
+    is never overridden (another ``--backend`` is refused with one line)."""
+    if backend is None:
+        return
+    have = spec.build.get("backend")
+    if have is not None and have != backend:
+        raise ScenarioError(spec.path, [f"build.backend = \"{have}\" but --backend {backend} was given; a scenario's "
+                                        "backend is never overridden (drop --backend, or change build.backend)"])
+    spec.build["backend"] = backend
+
+
 def run_scenario_cli(args) -> int:
     """``run``: exit 0 when complete, 1 when the run failed, 128 + signal number when interrupted."""
     spec = load_scenario(args.scenario)
+    apply_backend(spec, getattr(args, "backend", None))
     twin_file = twin_path(spec)     # compare_with: its twin must exist before anything runs
     out = args.out or os.path.join("results", sanitize_name(spec.name))
     algorithm = args.algorithm or spec.algorithm

@@ -189,6 +189,8 @@ def run_twin(spec, twin_file: str, out: str, args):
     from .system import load_scenario
 
     twin = load_scenario(twin_file)
+    if "backend" in spec.build and "backend" not in twin.build:   # the twin runs with the run's backend
+        twin.build["backend"] = spec.build["backend"]
     folder = os.path.join(out, twin.name)
     algorithm = getattr(args, "algorithm", None) or spec.algorithm
     h = getattr(args, "step_size", None) or spec.step_size

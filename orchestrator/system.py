@@ -698,8 +698,13 @@ def validate_against_fmus(spec: SystemSpec, infos: dict, text: str = "") -> list
         for k in u.parameters:
             c = infos[name]["causality"].get(k)
             if c != "parameter":
-                p.add(f"units.{name}.parameters.{k}", f"unit '{name}' has no parameter '{k}'"
-                      + (f" ({k} is an {c})" if c else ""), ("units", name, "parameters", k))
+                if k in infos[name].get("constants", {}):   # a plant parameter of a native build
+                    why = (f" ({k} is a constant of this build, {infos[name]['constants'][k]}; set it in "
+                           "[build.parameters] to build the FMUs for another value)")
+                else:
+                    why = f" ({k} is an {c})" if c else ""
+                p.add(f"units.{name}.parameters.{k}", f"unit '{name}' has no parameter '{k}'" + why,
+                      ("units", name, "parameters", k))
     _unit_parameter_problems(p, spec, infos)
     for port in spec.record:
         if port.var not in infos[port.unit]["causality"]:
@@ -714,7 +719,8 @@ def effective_plant(spec: SystemSpec, infos: dict):
 
     values, N, acts = {}, None, {}
     for name, info in infos.items():
-        starts = dict(info["starts"])
+        starts = dict(info.get("constants", {}))   # native builds declare the plant parameters as constants
+        starts.update(info["starts"])
         starts.update(spec.units[name].parameters)
         for k, v in starts.items():
             if k in PARAMETER_INFO:
