@@ -374,8 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export-ssp", help="export the scenario as an SSP archive",
                        description="Write the scenario's system as an SSP 1.0 archive with BeamClamped.fmu "
                                    "(the clamp inside the beam), loadable by libcosim; its default experiment "
-                                   "carries a fixed step verified for libcosim's fixed-step algorithm, or the "
-                                   "export warns.")
+                                   "carries a fixed step for libcosim's fixed-step algorithm. It says 'verified' "
+                                   "only when a --verify run covered exactly this scenario file, these FMU builds, "
+                                   "step, stop time and algorithm (recorded beside the FMUs).")
     p.add_argument("scenario")
     p.add_argument("--out", required=True, metavar="FILE.ssp", help="archive to write")
     p.add_argument("--fmu-dir", default=None, metavar="DIR",

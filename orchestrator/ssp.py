@@ -15,10 +15,18 @@ fixed-step algorithm (an ``osp:FixedStepAlgorithm`` annotation, which
 algorithm is a Jacobi scheme: every unit steps with the inputs from the previous
 communication point (our ``--algorithm jacobi`` on the same constraint-free
 system reproduces it to 1e-8, tests/integration/test_coupling.py). It is only
-stable and accurate for small enough steps, so the export uses a step the suite
-has verified (:data:`VERIFIED_FIXED_STEPS`, measured against the exact monolithic
-solution over the whole scenario and checked by the tests with libcosim itself),
-or it warns: see :func:`fixed_step_for`.
+stable and accurate for small enough steps, so the export's default step is the
+one the suite's tests check with libcosim for the shipped scenario
+(:data:`VERIFIED_FIXED_STEPS`, measured against the exact monolithic solution),
+else the scenario's step with a warning: see :func:`fixed_step_for`.
+
+"Verified" is said only for what a verification covered: ``--verify`` runs the
+exported system as libcosim computes it, under the energy watchdog, and records
+the scenario file's SHA-256, every FMU's build hash, the step, the stop time and
+the algorithm in ``ssp-verifications.json`` beside the FMUs; a later export is
+"verified" only when all of these are the same (:func:`verification_key`), and
+anything else (another controller order, another stop time, another build)
+prints "not verified: run with --verify".
 """
 from __future__ import annotations
 
@@ -156,7 +164,88 @@ def export_ssp(spec: SystemSpec, paths: dict, out_file: str, step_size: float | 
     return out_file
 
 
+#: beside the FMUs: the verifications ``export-ssp --verify`` passed, each with exactly what it covered
+VERIFICATIONS_FILE = "ssp-verifications.json"
+
+#: what ``--verify`` runs: the coupling libcosim's fixed-step algorithm computes
+VERIFY_ALGORITHM = "jacobi (libcosim fixed-step)"
+
+
+def verification_key(spec: SystemSpec, paths: dict, h: float):
+    """What a verification of this export covers: the scenario file (SHA-256), the build hash of every
+    FMU, the fixed step, the stop time and the algorithm. None when an FMU has no ``.build-hash``
+    (not built by this suite: nothing could be recorded for it)."""
+    import hashlib
+
+    from .build import BUILD_HASH_SUFFIX
+
+    builds = {}
+    for name, path in sorted(paths.items()):
+        try:
+            with open(str(path) + BUILD_HASH_SUFFIX) as f:
+                builds[name] = f.read().strip()
+        except OSError:
+            return None
+    try:
+        with open(spec.path, "rb") as f:
+            scenario = hashlib.sha256(f.read()).hexdigest()
+    except (OSError, TypeError):
+        return None
+    return {"scenario": spec.name, "scenario_sha256": scenario, "builds": builds, "step_size": float(h),
+            "stop_time": float(spec.stop_time), "algorithm": VERIFY_ALGORITHM}
+
+
+def _records_path(paths: dict) -> str:
+    return os.path.join(os.path.dirname(os.path.abspath(next(iter(paths.values())))), VERIFICATIONS_FILE)
+
+
+def _read_records(path: str) -> list:
+    import json
+
+    try:
+        with open(path) as f:
+            data = json.load(f)
+        return data if isinstance(data, list) else []
+    except (OSError, ValueError):
+        return []
+
+
+def find_verification(paths: dict, key):
+    """The recorded verification whose coverage is exactly ``key`` (:func:`verification_key`), or None."""
+    if key is None:
+        return None
+    for rec in _read_records(_records_path(paths)):
+        if isinstance(rec, dict) and rec.get("covers") == key:
+            return rec
+    return None
+
+
+def record_verification(paths: dict, key, result: dict) -> str:
+    """Add a passed verification to ``ssp-verifications.json`` beside the FMUs (written atomically)."""
+    import datetime
+    import json
+
+    path = _records_path(paths)
+    records = [r for r in _read_records(path) if not (isinstance(r, dict) and r.get("covers") == key)]
+    records.append({"covers": key, "result": result,
+                    "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")})
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(records, f, indent=1)
+    os.replace(tmp, path)
+    return path
+
+
+def _coverage(key) -> str:
+    return (f"scenario {key['scenario']} (file SHA-256 {key['scenario_sha256'][:12]}), builds "
+            + ", ".join(f"{n} {b[:12]}" for n, b in key["builds"].items())
+            + f", fixed step {key['step_size']:g} s, 0 .. {key['stop_time']:g} s, {key['algorithm']}")
+
+
 def export_ssp_cli(args) -> int:
+    """``export-ssp``: "verified" only for a verification that covered exactly this export (a
+    ``--verify`` now, or one recorded in ``ssp-verifications.json`` with the same scenario file, FMU
+    build hashes, step, stop time and algorithm); otherwise "not verified: run with --verify"."""
     from .master import resolve_fmus
     from .system import load_scenario
 
@@ -167,13 +256,24 @@ def export_ssp_cli(args) -> int:
     print(f"wrote {out} ({len(paths)} FMUs, {len(spec.bonds)} bonds as {2 * len(spec.bonds)} connections; "
           f"the clamp is inside BeamClamped.fmu; default experiment: libcosim fixed step {h:g} s, "
           f"0 .. {spec.stop_time:g} s)", file=sys.stdout)
-    known = VERIFIED_FIXED_STEPS.get(spec.name)
-    if warning is None and known:
-        print(f"  verified: at {known[0]:g} s libcosim's fixed-step result deviates from the exact monolithic "
-              f"solution by at most {known[1]:.2g} rad (object.q_2) over 0 .. {spec.stop_time:g} s")
+    key = verification_key(spec, paths, h)
     if getattr(args, "verify", False):
-        ok = verify_fixed_step(spec, paths, h)
-        return 0 if ok else 1
+        result = verify_fixed_step(spec, paths, h)
+        if result is None:
+            return 1
+        if key is None:
+            print("  not verified for later exports: an FMU has no .build-hash (not built by this suite), so what "
+                  "the verification covered cannot be recorded")
+        else:
+            where = record_verification(paths, key, result)
+            print(f"  verified: {_coverage(key)} (recorded in {where})")
+        return 0
+    rec = find_verification(paths, key)
+    if rec is not None:
+        print(f"  verified by --verify on {rec.get('date')}: {_coverage(key)}")
+        return 0
+    print("  not verified: run with --verify (no verification recorded for exactly this scenario file, these FMU "
+          f"builds, step {h:g} s, stop time {spec.stop_time:g} s and {VERIFY_ALGORITHM})")
     if warning:
         print(warning, file=sys.stderr)
     return 0
@@ -194,10 +294,11 @@ def _default_plant(spec, paths) -> bool:
     return plant is not None and plant == PlantParameters()
 
 
-def verify_fixed_step(spec, paths, h, out_dir=None) -> bool:
+def verify_fixed_step(spec, paths, h, out_dir=None):
     """Run the exported system with a fixed-step Jacobi coupling (what libcosim computes) and the energy watchdog.
 
-    Prints the energy created by the coupling and the watchdog's verdict; True when trustworthy.
+    Prints the energy created by the coupling and the watchdog's verdict. Returns the figures
+    (``energy_created``, ``energy_scale``, ``watchdog``) when trustworthy, else None.
     """
     import tempfile
 
@@ -210,11 +311,12 @@ def verify_fixed_step(spec, paths, h, out_dir=None) -> bool:
                        watchdog=WatchdogSettings("stop"))
     except RunFailed as exc:
         print(f"verification FAILED: fixed-step coupling at h = {h:g} s is not trustworthy: {exc}", file=sys.stderr)
-        return False
+        return None
     w = r.energy["watchdog"]
     print(f"  verification: fixed step {h:g} s over 0 .. {spec.stop_time:g} s: energy created by the coupling "
           f"{r.energy['bond_residual_sum']:.3e} J (energy scale {r.energy['energy_scale']:.3e} J), watchdog {w['status']}")
     if w["trustworthy"] is False:
         print(f"verification FAILED: the energy watchdog flagged the fixed-step coupling at h = {h:g} s", file=sys.stderr)
-        return False
-    return True
+        return None
+    return {"energy_created": r.energy["bond_residual_sum"], "energy_scale": r.energy["energy_scale"],
+            "watchdog": w["status"]}
