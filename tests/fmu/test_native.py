@@ -108,15 +108,32 @@ def test_native_model_description_is_the_pythonfmu_one(native_dir, reference_dir
     assert nat.get("modelName") == ref.get("modelName") == MODEL_IDENTIFIERS[name]
     assert nat.get("guid") != ref.get("guid")
 
-    def variables(root):
-        return [(sv.attrib, child.tag, child.attrib) for sv in root.find("ModelVariables") for child in sv]
+    from fmus.native.generate import _is_const_parameter
+    from orchestrator.fmu_metadata import read_model_structure
 
-    assert variables(nat) == variables(ref)  # names, value references, causality, units, descriptions, starts
-    for tag in ("UnitDefinitions", "ModelStructure", "DefaultExperiment", "LogCategories"):
+    def variables(root):
+        return [(sv.get("name"), sv.get("valueReference"), child.tag, child.attrib)
+                for sv in root.find("ModelVariables") for child in sv]
+
+    assert variables(nat) == variables(ref)  # names, value references, types, units, starts
+    constants = set()
+    for a, b in zip(nat.find("ModelVariables"), ref.find("ModelVariables")):
+        if b.get("causality") == "parameter" and _is_const_parameter(b.get("name")):
+            # the plant parameters of the build: settable in the Python unit, constants of the C runtime
+            assert (a.get("causality"), a.get("variability")) == ("local", "constant"), a.attrib
+            constants.add(a.get("name"))
+        else:
+            assert a.attrib == b.attrib
+    assert constants >= {"EI", "m_o"} & {sv.get("name") for sv in ref.find("ModelVariables")}
+    for got, want in zip(read_model_structure(ET.tostring(nat)), read_model_structure(ET.tostring(ref))):
+        assert got == {o: [d for d in deps if d not in constants] for o, deps in want.items()}
+    for tag in ("UnitDefinitions", "DefaultExperiment"):
         a, b = nat.find(tag), ref.find(tag)
         assert (a is None) == (b is None), tag
         if a is not None:
             assert ET.tostring(a).split() == ET.tostring(b).split(), tag
+    assert [c.get("name") for c in nat.find("LogCategories")] == [c.get("name") for c in ref.find("LogCategories")]
+    assert "pythonfmu" not in ET.tostring(nat.find("LogCategories")).decode()
     cs = nat.find("CoSimulation")
     assert cs.get("modelIdentifier") == ref.find("CoSimulation").get("modelIdentifier")
     assert cs.get("needsExecutionTool") == "false"
