@@ -320,7 +320,7 @@ def _finalize_fmu(path: Path, name: str, info: dict, runtime: Path, env: dict) -
             dst.write(runtime, f"binaries/linux64/{ident}.so")
             dst.writestr("resources/fmu_runtime.txt", runtime_record(ident, root.get("guid"), env))
             dst.writestr("sources/python_unit.c", PY_RUNTIME_SOURCE.read_text())
-            dst.writestr("documentation/index.html", documentation_html(xml, name, info))
+            dst.writestr("documentation/index.html", documentation_html(xml, name, info, env))
             dst.writestr("documentation/licenses/LICENSE.txt", license_text())
     os.replace(tmp, path)
 
