@@ -1,11 +1,14 @@
-"""Benchmark: memory growth over repeated instantiate/free cycles of each FMU (issue 8, target < 1 MB / 1000).
+"""Benchmark: time and memory of instantiate/step/free cycles of each FMU, both backends (issues 8, 17).
 
-Builds the four FMUs (default plant) into a temporary folder, plus a minimal
-pythonfmu FMU (one Real, no numpy) as a reference for what pythonfmu's runtime
-itself keeps per instantiation. Each FMU runs in a fresh subprocess: one fmpy
-``FMU2Slave`` (the library loaded once, as a host would), 50 warm-up cycles,
-then N cycles of instantiate -> setupExperiment -> enter/exit initialisation ->
-10 doSteps -> terminate -> freeInstance. Printed per FMU:
+Builds the four FMUs (default plant) of both backends into a temporary folder,
+plus a minimal FMU made by pythonfmu's own builder and export library (one Real,
+no numpy) as a reference for what pythonfmu's runtime keeps per instantiation.
+Each FMU runs in a fresh subprocess: one fmpy ``FMU2Slave`` (the library loaded
+once, as a host would), 50 warm-up cycles, then N cycles of instantiate ->
+setupExperiment -> enter/exit initialisation -> one doStep -> terminate ->
+freeInstance. Printed per FMU:
+
+* ``cycle``: wall time of one cycle (mean over the N cycles);
 
 * ``rss``: growth of the resident set over the N cycles (``/proc/self/statm``);
 * ``rss_trim``: the same after ``malloc_trim(0)`` (memory freed but not yet
@@ -16,7 +19,7 @@ then N cycles of instantiate -> setupExperiment -> enter/exit initialisation ->
 With ``--unit`` the cycles go through :class:`orchestrator.fmu.FmuUnit` (the
 master's wrapper: model description parsed and fmpy objects created per cycle).
 
-Run: flock /tmp/bench.lock python benchmarks/bench_fmu_memory.py [cycles] [--unit]
+Run: flock /tmp/bench.lock python benchmarks/bench_fmu_memory.py [cycles] [--unit] > docs/fmu_cycles.txt
 """
 import ctypes
 import gc
@@ -25,6 +28,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NAMES = ["Beam", "BeamClamped", "Object", "Controller"]
@@ -68,8 +72,7 @@ def child(path, cycles, use_unit):
         def cycle(i):
             u = FmuUnit(path, "unit")
             u.initialize(0.0)
-            for k in range(10):
-                u.do_step(k * 0.01, 0.01)
+            u.do_step(0.0, 0.01)
             u.close()
     else:
         md = read_model_description(path)
@@ -83,8 +86,7 @@ def child(path, cycles, use_unit):
             fmu.setupExperiment(startTime=0.0)
             fmu.enterInitializationMode()
             fmu.exitInitializationMode()
-            for k in range(10):
-                fmu.doStep(k * 0.01, 0.01)
+            fmu.doStep(0.0, 0.01)
             fmu.terminate()
             fmu.fmi2FreeInstance(fmu.component)
 
@@ -93,13 +95,15 @@ def child(path, cycles, use_unit):
     gc.collect()
     _trim()
     r0, o0, p0 = _rss_kib(), len(gc.get_objects()), len(sys.path)
+    t0 = time.perf_counter()
     for i in range(cycles):
         cycle(i)
+    dt = (time.perf_counter() - t0) / cycles
     gc.collect()
     r1 = _rss_kib()
     _trim()
     r2 = _rss_kib()
-    print("RESULT " + json.dumps({"rss_kib": r1 - r0, "rss_trim_kib": r2 - r0, "objects": len(gc.get_objects()) - o0,
+    print("RESULT " + json.dumps({"cycle_s": dt, "rss_kib": r1 - r0, "rss_trim_kib": r2 - r0, "objects": len(gc.get_objects()) - o0,
                                   "sys_path": [p0, len(sys.path)]}))
 
 
@@ -108,7 +112,9 @@ def build(out):
     from orchestrator.build import build_fmus
     from pythonfmu.builder import FmuBuilder
 
-    paths = {n: p for n, (p, _) in build_fmus(PlantParameters(), 4, out).items()}
+    paths = {f"{n} (pythonfmu)": p for n, (p, _) in build_fmus(PlantParameters(), 4, out).items()}
+    native = build_fmus(PlantParameters(), 4, os.path.join(out, "native"), backend="native")
+    paths.update({f"{n} (native)": p for n, (p, _) in native.items()})
     src = os.path.join(out, "minimal_slave.py")
     with open(src, "w") as f:
         f.write(MINIMAL)
@@ -120,8 +126,8 @@ def main(cycles, use_unit):
     with tempfile.TemporaryDirectory(prefix="bench_fmu_memory_") as out:
         paths = build(out)
         via = "orchestrator.fmu.FmuUnit" if use_unit else "one fmpy FMU2Slave"
-        print(f"instantiate/free cycles: {cycles} per FMU, each with 10 doSteps, via {via}; fresh process per FMU")
-        print(f"{'FMU':<32}{'rss growth':>14}{'after trim':>14}{'per cycle':>12}{'gc objects':>12}  sys.path")
+        print(f"instantiate/step/free cycles: {cycles} per FMU, each with one doStep, via {via}; fresh process per FMU")
+        print(f"{'FMU':<32}{'cycle':>10}{'rss growth':>14}{'after trim':>14}{'per cycle':>12}{'gc objects':>12}  sys.path")
         worst = 0.0
         for name, path in paths.items():
             cmd = [sys.executable, __file__, "--child", path, str(cycles)] + (["--unit"] if use_unit else [])
@@ -132,9 +138,9 @@ def main(cycles, use_unit):
                 worst = float("inf")
                 continue
             d = json.loads(lines[-1][7:])
-            if name in NAMES:
+            if name.split()[0] in NAMES:
                 worst = max(worst, d["rss_trim_kib"])
-            print(f"{name:<32}{d['rss_kib'] / 1024:>11.2f} MB{d['rss_trim_kib'] / 1024:>11.2f} MB"
+            print(f"{name:<32}{d['cycle_s'] * 1e3:>7.3f} ms{d['rss_kib'] / 1024:>11.2f} MB{d['rss_trim_kib'] / 1024:>11.2f} MB"
                   f"{d['rss_trim_kib'] / cycles:>9.2f} KB{d['objects']:>12d}  {d['sys_path'][0]} -> {d['sys_path'][1]}")
         verdict = "meets" if worst < 1024 else "MISSES"
         print(f"largest growth after trim among the suite's FMUs: {worst / 1024:.2f} MB over {cycles} cycles "

@@ -101,6 +101,8 @@ def create(resources: str, model_identifier: str, instance_name: str, visible: b
                           "install numpy and scipy there (see the FMU's documentation/index.html)")
     with open(os.path.join(resources, "slavemodule.txt")) as f:
         module_name = f.read().strip()
+    if resources not in sys.path:      # another FMU of the suite served by the same loaded binary
+        sys.path.insert(0, resources)
     use_bundled_fmus(os.path.join(resources, module_name + ".py"))
     drop_duplicate_paths()
     module = importlib.import_module(module_name)

@@ -99,6 +99,7 @@ typedef struct {
     fmi2ComponentEnvironment env;
     char *name;
     char *resources;
+    char identifier[128];            /* model identifier (one binary may serve several FMUs of the suite) */
     int visible, logging;
     PyObj *slave;
     PyObj *strings;                  /* the last fmi2GetString result (keeps its UTF-8 buffers alive) */
@@ -474,8 +475,6 @@ static PyObj *create_slave(prInstance *inst, const char *identifier, char *why, 
     return slave;
 }
 
-static char identifier_of_build[128];
-
 fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
                               fmi2String fmuResourceLocation, const fmi2CallbackFunctions *functions,
                               fmi2Boolean visible, fmi2Boolean loggingOn) {
@@ -534,7 +533,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     strcpy(inst->resources, resources);
     inst->visible = visible != fmi2False;
     inst->logging = loggingOn != fmi2False;
-    format_to(identifier_of_build, sizeof identifier_of_build, "%s", rec.identifier);
+    format_to(inst->identifier, sizeof inst->identifier, "%s", rec.identifier);
     gil = py.GILEnsure();
     inst->paths = py.ListNew(0);
     for (i = 0; i < rec.npaths; i++) {
@@ -543,7 +542,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
         py.DecRef(s);
     }
     record_free(&rec);
-    inst->slave = create_slave(inst, identifier_of_build, why, sizeof why);
+    inst->slave = create_slave(inst, inst->identifier, why, sizeof why);
     py.GILRelease(gil);
     if (inst->slave == NULL) {
         logInstantiate(functions, instanceName, "fmi2Instantiate: %s", why);
@@ -614,7 +613,7 @@ fmi2Status fmi2Reset(fmi2Component c) {
     {
         char why[PR_MSG];
         const int gil = py.GILEnsure();
-        PyObj *fresh = create_slave(inst, identifier_of_build, why, sizeof why);
+        PyObj *fresh = create_slave(inst, inst->identifier, why, sizeof why);
         if (fresh == NULL) {
             py.GILRelease(gil);
             logError(inst, "fmi2Reset: %s", why);
