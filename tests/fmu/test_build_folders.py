@@ -29,15 +29,14 @@ def _hashes(folder):
     return out
 
 
-def _scenario_copy(tmp_path, name, **changes):
-    """A copy of a shipped scenario (and the twins it names) with ``key = value`` lines replaced."""
+def _scenario_copy(tmp_path, name, old, new):
+    """A copy of a shipped scenario (and the twins it names) with the line starting ``old`` replaced by ``new``."""
     for f in os.listdir(SCENARIOS):
         shutil.copy(os.path.join(SCENARIOS, f), tmp_path / f)
     path = tmp_path / f"{name}.toml"
     lines = path.read_text().splitlines()
-    for key, value in changes.items():
-        lines = [f"{key} = {value}" if ln.split("=")[0].strip() == key else ln for ln in lines]
-    path.write_text("\n".join(lines) + "\n")
+    assert sum(ln.startswith(old) for ln in lines) == 1, old
+    path.write_text("\n".join(new if ln.startswith(old) else ln for ln in lines) + "\n")
     return str(path)
 
 
@@ -114,17 +113,17 @@ def _export(capsys, scenario, fmu_dir, out, *extra):
 
 
 def test_export_ssp_of_an_unverified_copy_says_not_verified(ssp_fmus, tmp_path, capsys):
-    long = _scenario_copy(tmp_path, "closed_loop_step", stop_time="500.0")
+    long = _scenario_copy(tmp_path, "closed_loop_step", "stop_time = 100.0", "stop_time = 500.0")
     code, cap = _export(capsys, long, ssp_fmus, str(tmp_path / "long.ssp"))
     assert code == 0 and "not verified: run with --verify" in cap.out and "  verified" not in cap.out, cap.out
     (tmp_path / "o6").mkdir()
-    order6 = _scenario_copy(tmp_path / "o6", "closed_loop_step", order="6")
+    order6 = _scenario_copy(tmp_path / "o6", "closed_loop_step", "order = 4", "order = 6")
     code, cap = _export(capsys, order6, str(tmp_path / "fmus6"), str(tmp_path / "o6.ssp"))
     assert code == 0 and "not verified: run with --verify" in cap.out and "  verified" not in cap.out, cap.out
 
 
 def test_export_ssp_verified_only_for_what_was_verified(ssp_fmus, tmp_path, capsys):
-    short = _scenario_copy(tmp_path, "closed_loop_step", stop_time="0.5")
+    short = _scenario_copy(tmp_path, "closed_loop_step", "stop_time = 100.0", "stop_time = 0.5")
     code, cap = _export(capsys, short, ssp_fmus, str(tmp_path / "a.ssp"), "--verify")
     assert code == 0 and "  verified: scenario closed_loop_step" in cap.out and "0 .. 0.5 s" in cap.out, cap.out
     code, cap = _export(capsys, short, ssp_fmus, str(tmp_path / "b.ssp"))
@@ -132,6 +131,6 @@ def test_export_ssp_verified_only_for_what_was_verified(ssp_fmus, tmp_path, caps
     code, cap = _export(capsys, short, ssp_fmus, str(tmp_path / "c.ssp"), "--step-size", "0.002")
     assert code == 0 and "not verified: run with --verify" in cap.out, cap.out       # another step
     (tmp_path / "t2").mkdir()
-    other = _scenario_copy(tmp_path / "t2", "closed_loop_step", stop_time="0.6")
+    other = _scenario_copy(tmp_path / "t2", "closed_loop_step", "stop_time = 100.0", "stop_time = 0.6")
     code, cap = _export(capsys, other, ssp_fmus, str(tmp_path / "d.ssp"))
     assert code == 0 and "not verified: run with --verify" in cap.out, cap.out       # another stop time
