@@ -1,20 +1,24 @@
 """Build the suite's FMUs with pythonfmu (``python -m orchestrator build``).
 
-Each FMU bundles the whole :mod:`fmus` package in its resources (so it needs
-only numpy and scipy on its host, pythonfmu's runtime being embedded by the
-builder) and a ``build_info.json`` with the plant parameters and their
-fingerprint; the controller FMU also carries the reduced controller designed
-for exactly those parameters. The builder completes pythonfmu's model
+Each FMU bundles the whole :mod:`fmus` package in its resources and a
+``build_info.json`` with the plant parameters and their fingerprint; the
+controller FMU also carries the reduced controller designed for exactly those
+parameters. Its binary is the suite's C runtime (``fmus/pyruntime/python_unit.c``,
+compiled here; pythonfmu's export library is not shipped), which loads the
+interpreter recorded in ``resources/fmu_runtime.txt`` (:func:`python_environment`)
+and calls the unit's pythonfmu slave. The builder completes pythonfmu's model
 description (:func:`orchestrator.fmu_metadata.finalize_model_description`:
-SI base units, default experiment, log categories) and adds
-``documentation/index.html`` and ``documentation/licenses/LICENSE.txt``.
+SI base units, default experiment, log categories; the model structure probed on
+the unit, :func:`unit_dependencies`) and adds ``documentation/index.html`` (with
+what a host needs) and ``documentation/licenses/LICENSE.txt``.
 
 Beside each ``NAME.fmu`` it writes
 
 * ``NAME.fmu.sha256``: the file's SHA-256 checksum in ``sha256sum -c`` format;
 * ``NAME.fmu.build-hash``: the digest of the build inputs
-  (:func:`build_inputs_digest`: the source of :mod:`fmus`, pythonfmu's version,
-  the plant parameters and, for the controller, the design settings).
+  (:func:`build_inputs_digest`: the backend, the source of :mod:`fmus`, the metadata,
+  pythonfmu's version, the interpreter, the plant parameters and, for the
+  controller, the design settings).
 
 An FMU is rebuilt only when its build inputs changed or the file no longer
 matches its checksum; ``log`` receives one line per FMU saying which and why.
@@ -22,9 +26,8 @@ matches its checksum; ``log`` receives one line per FMU saying which and why.
 The FMU file names stay ``Beam.fmu``, ``BeamClamped.fmu``, ``Object.fmu`` and
 ``Controller.fmu``; their FMI model identifiers are specific to the suite
 (:data:`~orchestrator.fmu_metadata.MODEL_IDENTIFIERS`: ``TimoshenkoBeam`` ...).
-pythonfmu 0.7 re-executes an FMU's entry script at every ``fmi2Instantiate``;
-the entry script written here only imports the unit's class (see
-:mod:`fmus.fmu_bootstrap` for why).
+The entry script written here only imports the unit's class; the runtime
+imports it once per process (:mod:`fmus.fmu_bootstrap`).
 """
 from __future__ import annotations
 

@@ -436,7 +436,11 @@ static PyObj *args2(PyObj *a, PyObj *b) {
 
 #define CHECK_INSTANCE(F)                                                   \
     prInstance *inst = (prInstance *)c;                                     \
-    if (inst == NULL || inst->slave == NULL) return fmi2Error
+    if (inst == NULL || inst->slave == NULL) return fmi2Error;              \
+    if (!py.IsInitialized()) {                                              \
+        logError(inst, "fmi2" #F ": the host's Python interpreter has been finalised."); \
+        return fmi2Error;                                                   \
+    }
 
 #define CHECK_NOT_NULL(F, p)                                                \
     if ((p) == NULL) {                                                      \
@@ -561,11 +565,13 @@ void fmi2FreeInstance(fmi2Component c) {
     prInstance *inst = (prInstance *)c;
     int gil;
     if (inst == NULL) return;
-    gil = py.GILEnsure();
-    if (inst->slave) py.DecRef(inst->slave);
-    if (inst->strings) py.DecRef(inst->strings);
-    if (inst->paths) py.DecRef(inst->paths);
-    py.GILRelease(gil);
+    if (py.IsInitialized()) {            /* a Python host that already finalised its interpreter owns nothing */
+        gil = py.GILEnsure();
+        if (inst->slave) py.DecRef(inst->slave);
+        if (inst->strings) py.DecRef(inst->strings);
+        if (inst->paths) py.DecRef(inst->paths);
+        py.GILRelease(gil);
+    }
     free(inst->name);
     free(inst->resources);
     free(inst);
