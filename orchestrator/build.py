@@ -41,6 +41,7 @@ import fmus
 from fmus.parameters import PlantParameters
 
 from .fmu_metadata import MODEL_IDENTIFIERS, MetadataError, documentation_html, finalize_model_description, license_text
+from .lifecycle import write_text_nofollow
 
 __all__ = ["BuildError", "build_fmus", "build_inputs_digest", "reuse_problem", "file_sha256", "FMU_SCRIPTS",
            "FMU_CLASSES", "BUILD_HASH_SUFFIX", "CHECKSUM_SUFFIX", "BACKENDS"]
@@ -214,6 +215,8 @@ def _entry_script(name: str) -> tuple:
 def _finalize_fmu(path: Path, name: str, info: dict) -> None:
     """Rewrite the FMU at ``path`` with the final model description, documentation and licence."""
     tmp = path.with_name(path.name + ".tmp")
+    if tmp.is_symlink():
+        tmp.unlink()         # never written through a link
     with zipfile.ZipFile(path) as src:
         xml = finalize_model_description(src.read("modelDescription.xml"), name, info)
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as dst:
@@ -315,6 +318,8 @@ def build_fmus(params: PlantParameters | None = None, order: int = 4, out: str =
             script.write_text(text)
             shutil.copy2(FMUS_DIR / "fmu_bootstrap.py", script.parent / "fmu_bootstrap.py")
             partial = out_dir / f".{name}.partial.fmu"
+            if partial.is_symlink():
+                partial.unlink()     # never written through a link
             try:
                 FmuBuilder.build_FMU(script, dest=partial,
                                      project_files=[pkg, info_path, script.parent / "fmu_bootstrap.py"],
@@ -334,8 +339,9 @@ def build_fmus(params: PlantParameters | None = None, order: int = 4, out: str =
             # the build-hash file is the commit marker: removed first, written last
             Path(str(fmu_path) + BUILD_HASH_SUFFIX).unlink(missing_ok=True)
             os.replace(partial, fmu_path)
-        Path(str(fmu_path) + CHECKSUM_SUFFIX).write_text(f"{file_sha256(fmu_path)}  {fmu_path.name}\n")
-        Path(str(fmu_path) + BUILD_HASH_SUFFIX).write_text(digest + "\n")
+        # sidecars written beside and renamed: never through a symbolic link planted in the FMU folder
+        write_text_nofollow(str(fmu_path) + CHECKSUM_SUFFIX, f"{file_sha256(fmu_path)}  {fmu_path.name}\n")
+        write_text_nofollow(str(fmu_path) + BUILD_HASH_SUFFIX, digest + "\n")
         results[name] = (str(fmu_path), True)
         if log:
             log(f"{fmu_path}: built ({problem})")

@@ -15,8 +15,16 @@ Every failure exits non-zero with one message naming the option, variable or
 path, never a traceback for a user mistake. Exit codes: 0 success; 1 a run or a
 computation failed (a run's results so far are kept and its energy.json says
 why); 2 invalid input (option, scenario file, path); 3 the output folder is in
-use by another run; 128 + N a run stopped by signal N (130 SIGINT, 143 SIGTERM)
-after finishing its current step and writing everything.
+use by another run or sweep (the message names the holder; ``sweep`` also exits
+3 when some samples failed); 128 + N a command stopped by signal N (130 SIGINT, 143
+SIGTERM, 129 SIGHUP): a run finishes its current step, writes its status
+(``energy.json`` ``"status": "interrupted"``, ``"signal"``) and figures and frees its
+folder; a sweep keeps its completed records, writes its table and frees its folder;
+the open-loop twin of a run and ``export-ssp --verify`` end the same way.
+
+JSON written by any subcommand (files and ``--json``) is standard JSON: a
+non-finite number is ``null`` and its key path is listed in the object's
+``"nonfinite"`` member with ``"inf"``, ``"-inf"`` or ``"nan"``.
 """
 from __future__ import annotations
 
@@ -120,7 +128,8 @@ def cmd_model(args) -> int:
 
     s = model_summary(_params(args))
     if args.json:
-        print(json.dumps(s))
+        from .lifecycle import json_dumps
+        print(json_dumps(s))
     else:
         print(format_model_summary(s))
     return 0
@@ -140,12 +149,22 @@ def cmd_reference(args) -> int:
     params = _params(args)
     stop = args.stop_time if args.stop_time is not None else 100.0
     h = args.step_size if args.step_size is not None else 0.01
-    TimeGrid(stop, h, limit_option=None)       # refuses absurd step counts with their number
+    check_reference_grid(stop, h)
     info = run_reference(params, stop, h, args.out)
     print(f"wrote {args.out}/reference.csv and {args.out}/reference.png ({info['steps']} steps; "
           f"final angular position at b {info['theta_b_final']:.6f} rad; "
           f"max midpoint energy-balance error {info['max_midpoint_balance_error']:.2e} J)")
     return 0
+
+
+def check_reference_grid(stop: float, h: float, where: str = "") -> None:
+    """The monolithic reference's grid: at least one full step (h <= stop) and no absurd step count."""
+    from .lifecycle import TimeGrid
+
+    if h > stop:
+        raise CliError(f"--step-size {h:g} s is larger than the stop time {stop:g} s{where}: the reference takes "
+                       "whole steps of h; use a step <= the stop time")
+    TimeGrid(stop, h, limit_option=None)       # refuses absurd step counts with their number
 
 
 def _design_kwargs(args) -> dict:
@@ -167,7 +186,8 @@ def cmd_design(args) -> int:
     if args.out:
         write_design_outputs(args.out, report, d, plant, params, controller=ok)
     if args.json:
-        print(json.dumps(report))
+        from .lifecycle import json_dumps
+        print(json_dumps(report))
     else:
         print(format_design_report(report))
         if args.out:
@@ -384,15 +404,20 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run every sample of a sweep file (a base scenario, plant axes of the true plant, "
                                    "design and simulation axes; see scenarios/quick_sweep.toml) as one "
                                    "co-simulation in Dask worker processes; writes DIR/sweep.csv, sweep.parquet, "
-                                   "sweep.json and figures. Rerun with the same --out to resume. Exit status 0: "
-                                   "every sample ran; 3: some samples failed (recorded); 130: interrupted.")
+                                   "sweep.json and figures. Rerun with the same --out to resume. The sweep owns "
+                                   "its --out while it runs (a second sweep or run there is refused). Exit status "
+                                   "0: every sample ran; 2: invalid input (sweep file, options, scheduler); 3: some "
+                                   "samples failed (recorded) or --out is in use (the holder named); 128 + N: "
+                                   "stopped by signal N (130 SIGINT, 143 SIGTERM, 129 SIGHUP; completed samples "
+                                   "kept, rerun to resume).")
     p.add_argument("sweep", help="sweep TOML file")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default results/<sweep name>)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="an existing Dask scheduler: tcp://host:port or a scheduler file "
                         "(default: a local cluster of worker processes)")
     p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="worker processes of the local cluster (integer >= 1; default: one per core)")
+                   help="worker processes of the local cluster (integer from 1 to the machine's bound: its cores, "
+                        "and its available memory at 512 MiB per worker; default: that bound)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
     p.set_defaults(func=cmd_sweep)
     return ap
@@ -422,6 +447,12 @@ def _given_options(args) -> str:
     return ", ".join(parts) or "the default values"
 
 
+def _output_of(args) -> str | None:
+    """The file or folder the command writes (named in an error that carries no file name), or None."""
+    out = getattr(args, "out", None)
+    return str(out) if out else None
+
+
 def console_main() -> None:
     """Entry point of ``python -m orchestrator`` and ``timoshenko-cosim``: :func:`main`, then exit.
 
@@ -434,29 +465,64 @@ def console_main() -> None:
     import atexit
 
     code = main()
-    for stream in (sys.stdout, sys.stderr):
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:                 # the reader closed the pipe (``| head``): quietly, as SIGPIPE would
         try:
-            stream.flush()
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except OSError:
+            pass
+        code = code or 128 + 13
+    except (OSError, ValueError) as exc:    # e.g. ``model > /dev/full``: say so, never a silent success
+        reason = getattr(exc, "strerror", None) or str(exc)
+        try:
+            print(f"error: cannot write the standard output: {reason}", file=sys.stderr)
         except (OSError, ValueError):
             pass
+        code = code or 1
+    try:
+        sys.stderr.flush()
+    except (OSError, ValueError):
+        pass
     atexit._run_exitfuncs()
     os._exit(code)
 
 
 def main(argv=None) -> int:
-    """Run one subcommand; every user mistake ends in one ``error:`` line and a non-zero exit code."""
-    import numpy as np
+    """Run one subcommand; every user mistake ends in one ``error:`` line and a non-zero exit code.
 
-    from .lifecycle import GridError, OutputBusy, OutputError
-    from .system import ScenarioError
+    SIGTERM and SIGHUP unwind like Ctrl-C while it runs (exit 128 + N); the handlers are put back after.
+    """
+    from .lifecycle import install_exit_signals, restore_signals, signal_name, signal_number
 
     ap = build_parser()
     args = ap.parse_args(argv)
+    saved = install_exit_signals()
+    try:
+        return _dispatch(args)
+    except KeyboardInterrupt as exc:   # a signal that arrived while an error was being reported
+        n = signal_number(exc)
+        print(f"\n{args.command}: interrupted ({signal_name(n)})", file=sys.stderr)
+        return 128 + n
+    finally:
+        restore_signals(saved)
+
+
+def _dispatch(args) -> int:
+    """Run the subcommand of ``args``; every exception a user can cause becomes one line and an exit code."""
+    import numpy as np
+
+    from .lifecycle import GridError, OutputBusy, OutputError, signal_name, signal_number
+    from .system import ScenarioError
+
     try:
         return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        print(f"\n{args.command}: interrupted by the user", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        n = signal_number(exc)
+        print(f"\n{args.command}: interrupted ({signal_name(n)})", file=sys.stderr)
+        return 128 + n
+    except BrokenPipeError:   # the reader of the standard output closed it (``| head``): as SIGPIPE would, quietly
+        return 128 + 13
     except OutputBusy as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3
@@ -475,7 +541,13 @@ def main(argv=None) -> int:
         print(f"error: {exc} (with {_given_options(args)})", file=sys.stderr)
         return 2
     except OSError as exc:
-        where = f"{exc.filename}: " if exc.filename else ""
+        if exc.filename:
+            where = f"{exc.filename}: "
+        elif _output_of(args):
+            where = f"{_output_of(args)}: "
+        else:   # a subcommand without an output file writes only to the standard output
+            where = ("cannot write the standard output: " if exc.errno in (errno.ENOSPC, errno.EIO, errno.EFBIG)
+                     else "")
         print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2 if exc.errno in _PATH_ERRNOS else 1
     except RuntimeError as exc:

@@ -22,12 +22,11 @@ from __future__ import annotations
 import atexit
 import os
 import shutil
-import tempfile
 from ctypes import byref, c_double, c_int, c_size_t, c_uint, c_void_p
 from time import perf_counter
 
 import numpy as np
-from fmpy import extract, read_model_description
+from fmpy import read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Slave, calloc, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, free)
@@ -80,7 +79,9 @@ def _extracted(path: str) -> str:
     key = (os.path.abspath(path), st.st_size, st.st_mtime_ns)
     d = _EXTRACTED.get(key)
     if d is None or not os.path.isdir(d):
-        d = extract(path, unzipdir=tempfile.mkdtemp(prefix="fmu_"))
+        from .fmu_check import safe_extract
+
+        d = safe_extract(path)     # within the size limit; a partial extraction is removed
         _share_binaries(d)
         _EXTRACTED[key] = d
     return d

@@ -15,10 +15,19 @@ Three independent pieces the master composes:
   ``write``; on any OSError (a full disk) the file is cut back to the last
   complete row, so ``results.csv`` always ends with a complete row. Numbers are
   written shortest-repr (``repr(float)``, which round-trips) and never ``-0``.
-* :func:`deferred_signals` -- SIGINT and SIGTERM only set a flag that the
-  master reads between macro steps (pythonfmu units run Python code in this
+* :func:`deferred_signals` -- SIGINT, SIGTERM and SIGHUP only set a flag that
+  the master reads between macro steps (pythonfmu units run Python code in this
   interpreter, so a KeyboardInterrupt raised by the default handler would land
-  inside a unit's doStep).
+  inside a unit's doStep). Every command ends the same way on any of the three:
+  status written, lock freed, exit code 128 + N (130, 143, 129).
+* Symbolic links: nothing this module writes, locks, renames or deletes is
+  reached through a symbolic link (files are opened with ``O_NOFOLLOW``, folder
+  entries are examined with ``lstat``), so a link planted in a shared results
+  folder cannot make a run overwrite a file elsewhere; such a link is refused
+  with a message naming it.
+* JSON: every JSON file and ``--json`` output is standard JSON; a non-finite
+  number is written as ``null`` and listed in the object's ``"nonfinite"``
+  member (key path -> ``"inf"``, ``"-inf"`` or ``"nan"``), see :func:`json_safe`.
 * :class:`TimeGrid` -- the communication points: regular steps of h, and a
   shorter final step when the stop time is not a multiple of h, so every run
   ends exactly at its stop time; absurd step counts are refused before the run.
@@ -34,6 +43,7 @@ import re
 import shutil
 import signal
 import socket
+import stat
 import sys
 import threading
 import time as _time
@@ -41,14 +51,18 @@ from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["OutputError", "OutputBusy", "OutputWriteError", "GridError", "RunOutput", "CsvWriter", "TimeGrid",
+__all__ = ["OutputError", "OutputBusy", "OutputWriteError", "GridError", "RunOutput", "FolderLock", "CsvWriter",
+           "TimeGrid", "open_nofollow", "json_safe", "json_dumps", "restore_nonfinite", "write_text_nofollow",
            "clip_step", "deferred_signals", "stop_requested", "signal_name", "check_output_dir",
            "check_output_file", "check_input_dir", "sanitize_name", "write_json_atomic", "write_csv_columns",
-           "iter_csv", "read_csv", "read_csv_decimated", "RUN_FILES", "DEFAULT_MAX_STEPS", "STATUS_RESERVE"]
+           "iter_csv", "read_csv", "read_csv_decimated", "RUN_FILES", "DEFAULT_MAX_STEPS", "STATUS_RESERVE",
+           "HANDLED_SIGNALS", "Terminated", "install_exit_signals", "restore_signals", "signal_number"]
 
 #: Files a run writes into its folder (moved aside into ``previous/`` when a new run starts there).
 RUN_FILES = ("results.csv", "energy.json", "energy_history.csv", "theta_b.png", "energy.png", "fig4.png",
-             "summary.json")
+             "summary.json", "step_history.csv", "step_size.png", "results_resampled.csv")
+#: Marker file of a ``previous/`` folder made by a run (only such a folder is ever replaced).
+PREVIOUS_MARKER = ".previous-run"
 #: Default limit on the number of macro steps of one run (``--max-steps``).
 DEFAULT_MAX_STEPS = 10 ** 8
 #: Size energy.json is padded to while the run goes (room for the final status on a full disk).
@@ -119,16 +133,54 @@ def check_output_dir(path: str, option: str = "--out", create: bool = False, sho
         raise OutputError(f"{name}: {anchor} is a file, not a folder")
     if not os.access(anchor, os.W_OK | os.X_OK):
         raise OutputError(f"{name}: {anchor} is not writable")
+    _check_path_lengths(path, anchor, name)
     if create:
+        made = []
         try:
-            os.makedirs(path, exist_ok=True)
+            _makedirs(path, made)
             probe = os.path.join(path, f".write-test-{os.getpid()}")
-            with open(probe, "w"):
-                pass
+            os.close(open_nofollow(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL))
             os.unlink(probe)
         except OSError as exc:
+            for d in reversed(made):     # leave nothing behind: the folders this call created
+                try:
+                    os.rmdir(d)
+                except OSError:
+                    break
             raise OutputError(f"{name}: cannot write there: {_reason(exc)}") from None
     return path
+
+
+def _check_path_lengths(path: str, anchor: str, name: str) -> None:
+    """Refuse a path with a component longer than the file system's NAME_MAX or longer than PATH_MAX in all."""
+    try:
+        name_max = os.pathconf(anchor, "PC_NAME_MAX")
+        path_max = os.pathconf(anchor, "PC_PATH_MAX")
+    except (OSError, ValueError):
+        name_max, path_max = 255, 4096
+    full = os.path.abspath(path)
+    for part in full.split(os.sep):
+        if len(os.fsencode(part)) > name_max:
+            raise OutputError(f"{name}: the name {part[:40]}... has {len(os.fsencode(part))} bytes, more than the "
+                              f"{name_max} the file system allows")
+    if len(os.fsencode(full)) + 64 > path_max:   # room for the files written inside
+        raise OutputError(f"{name}: the path has {len(os.fsencode(full))} bytes; with the files inside it would "
+                          f"exceed the {path_max} bytes the system allows")
+
+
+def _makedirs(path: str, made: list) -> None:
+    """``os.makedirs(path, exist_ok=True)`` that lists the folders it created in ``made`` (outermost first)."""
+    path = os.path.abspath(path)
+    todo = []
+    p = path
+    while not os.path.lexists(p):
+        todo.append(p)
+        p = os.path.dirname(p)
+    for d in reversed(todo):
+        os.mkdir(d)
+        made.append(d)
+    if not os.path.isdir(path):
+        raise OSError(errno.ENOTDIR, "not a folder", path)
 
 
 def check_output_file(path: str, option: str = "--out") -> str:
@@ -137,6 +189,11 @@ def check_output_file(path: str, option: str = "--out") -> str:
         raise OutputError(f"{option}: an empty path is not a file")
     if os.path.isdir(path):
         raise OutputError(f"{option} {path}: is a folder, expected a file")
+    if os.path.islink(path):
+        raise OutputError(f"{option} {path}: is a symbolic link; refusing to write through it")
+    if os.path.lexists(path) and not stat.S_ISREG(os.lstat(path).st_mode):
+        raise OutputError(f"{option} {path}: exists and is not a regular file (a device, pipe or socket); "
+                          "choose a file name")
     check_output_dir(os.path.dirname(os.path.abspath(path)), option, create=True, shown=path)
     return path
 
@@ -163,14 +220,123 @@ def _write_all(fd: int, data: bytes) -> None:
         view = view[n:]
 
 
+_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+
+
+def open_nofollow(path: str, flags: int = os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode: int = 0o644) -> int:
+    """``os.open`` that never follows a symbolic link at ``path`` (the one way this suite opens a file it writes).
+
+    Raises
+    ------
+    OutputError
+        ``path`` is a symbolic link (named, with the reason: it is not followed).
+    OSError
+        Any other failure (its ``filename`` is ``path``).
+    """
+    try:
+        return os.open(path, flags | _NOFOLLOW, mode)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP or (exc.errno in (errno.EEXIST, errno.EMLINK) and os.path.islink(path)):
+            raise OutputError(f"{path} is a symbolic link; refusing to write through it (remove it, or choose "
+                              "another folder)") from None
+        if exc.filename is None:
+            exc.filename = path
+        raise
+
+
+def write_text_nofollow(path: str, data, atomic: bool = True) -> None:
+    """Write ``data`` (str or bytes) to ``path``, never through a symbolic link; by write-then-rename if ``atomic``."""
+    if isinstance(data, str):
+        data = data.encode()
+    target = f"{path}.tmp" if atomic else path
+    if atomic and os.path.islink(target):
+        os.unlink(target)
+    fd = open_nofollow(target)
+    try:
+        _write_all(fd, data)
+    except OSError as exc:
+        os.close(fd)
+        if atomic:
+            try:
+                os.unlink(target)
+            except OSError:
+                pass
+        raise OSError(exc.errno, exc.strerror, path) from None
+    os.close(fd)
+    if atomic:
+        os.replace(target, path)      # replaces a link at ``path`` itself, never its target
+
+
+def json_safe(obj, _path: str = "", _found: dict | None = None):
+    """``obj`` with every non-finite float replaced by None, and the replaced key paths.
+
+    Returns ``(clean, nonfinite)``: ``nonfinite`` maps the dotted key path of each
+    replaced number (list items as ``[i]``) to ``"inf"``, ``"-inf"`` or ``"nan"``.
+    Numpy scalars become Python numbers.
+    """
+    found = {} if _found is None else _found
+    if isinstance(obj, dict):
+        out = {k: json_safe(v, f"{_path}.{k}" if _path else str(k), found)[0] for k, v in obj.items()}
+    elif isinstance(obj, (list, tuple)):
+        out = [json_safe(v, f"{_path}[{i}]", found)[0] for i, v in enumerate(obj)]
+    elif isinstance(obj, (bool, np.bool_)):
+        out = bool(obj)
+    elif isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        if math.isfinite(v):
+            out = v
+        else:
+            found[_path] = "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
+            out = None
+    elif isinstance(obj, np.integer):
+        out = int(obj)
+    else:
+        out = obj
+    return out, found
+
+
+def json_dumps(obj, **kw) -> str:
+    """Standard JSON of ``obj``: non-finite numbers as ``null``, listed in ``"nonfinite"`` (see :func:`json_safe`).
+
+    A dict gets the member ``"nonfinite"`` only when something was replaced; a
+    list of dicts gets it per item.
+    """
+    if isinstance(obj, list):
+        return "[" + ", ".join(json_dumps(x, **kw) for x in obj) + "]" if obj else "[]"
+    clean, found = json_safe(obj)
+    if found and isinstance(clean, dict):
+        clean["nonfinite"] = dict(clean.get("nonfinite") or {}, **found)
+    kw.setdefault("default", str)
+    return json.dumps(clean, allow_nan=False, **kw)
+
+
+_NONFINITE = {"inf": math.inf, "-inf": -math.inf, "nan": math.nan}
+
+
+def restore_nonfinite(obj: dict) -> dict:
+    """Undo :func:`json_dumps` for top-level keys of a dict read back (``"nonfinite"`` removed)."""
+    flags = obj.pop("nonfinite", None) if isinstance(obj, dict) else None
+    if isinstance(flags, dict):
+        for k, v in flags.items():
+            if k in obj and obj[k] is None and v in _NONFINITE:
+                obj[k] = _NONFINITE[v]
+    return obj
+
+
 def write_json_atomic(path: str, obj: dict, pad_to: int = 0) -> None:
-    """Write ``obj`` as JSON to ``path`` by write-then-rename (readers never see a half-written file)."""
-    text = json.dumps(obj, indent=1, allow_nan=True) + "\n"
+    """Write ``obj`` as standard JSON to ``path`` by write-then-rename (readers never see a half-written file).
+
+    Non-finite numbers are written as ``null`` and listed in ``"nonfinite"`` (:func:`json_dumps`);
+    neither the temporary file nor ``path`` is ever reached through a symbolic link.
+    """
+    text = json_dumps(obj, indent=1) + "\n"
     data = text.encode()
     if len(data) < pad_to:
         data += b" " * (pad_to - len(data) - 1) + b"\n"
     tmp = f"{path}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    if os.path.islink(tmp):
+        os.unlink(tmp)
+    fd = open_nofollow(tmp)
     try:
         _write_all(fd, data)
         os.fsync(fd)
@@ -187,11 +353,11 @@ def write_json_atomic(path: str, obj: dict, pad_to: int = 0) -> None:
 
 def _write_json_in_place(path: str, obj: dict) -> None:
     """Last resort on a full disk: overwrite ``path`` in place within the blocks it already has."""
-    data = (json.dumps(obj, separators=(",", ":")) + "\n").encode()
-    size = os.path.getsize(path)
+    data = (json_dumps(obj, separators=(",", ":")) + "\n").encode()
+    size = os.lstat(path).st_size
     if len(data) > size:
         raise OSError(errno.ENOSPC, "no room for the final status in energy.json")
-    fd = os.open(path, os.O_WRONLY)
+    fd = open_nofollow(path, os.O_WRONLY)
     try:
         _write_all(fd, data + b" " * (size - len(data) - 1) + b"\n")
         os.fsync(fd)
@@ -276,7 +442,7 @@ class CsvWriter:
         self._n = 0
         self.rows = 0          # rows handed to the writer
         self.rows_written = 0  # rows on disk
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._fd = open_nofollow(path)
         self._good = 0
         self._write((",".join(header) + "\n").encode(), 0)
 
@@ -381,10 +547,15 @@ def iter_csv(path: str, columns=None, block_bytes: int = 1 << 20):
     run killed while writing) is not a complete row and is skipped.
     """
     with open(path, "rb") as f:
-        head = f.readline()
+        head = f.readline(1 << 16)
         if not head.endswith(b"\n"):
-            raise OutputError(f"{path}: no complete header line")
-        header = head.decode().strip().split(",")
+            raise OutputError(f"{path}: no complete header line (line 1)")
+        try:
+            header = head.decode("utf-8").strip().split(",")
+        except UnicodeDecodeError:
+            raise OutputError(f"{path} (line 1): the header is not text (not a CSV written by this suite)") from None
+        if not header or any(not h or not h.isprintable() for h in header) or len(set(header)) != len(header):
+            raise OutputError(f"{path} (line 1): not a CSV header of named columns; got {head[:80]!r}")
         if columns is None:
             use = list(range(len(header)))
         else:
@@ -394,6 +565,7 @@ def iter_csv(path: str, columns=None, block_bytes: int = 1 << 20):
             use = [header.index(c) for c in columns]
         names = [header[i] for i in use]
         rest = b""
+        line = 1      # lines before the block
         while True:
             data = f.read(block_bytes)
             if not data:
@@ -402,9 +574,31 @@ def iter_csv(path: str, columns=None, block_bytes: int = 1 << 20):
             cut = data.rfind(b"\n") + 1
             rest = data[cut:]
             if cut:
-                arr = np.loadtxt(io.BytesIO(data[:cut]), delimiter=",", usecols=use, ndmin=2, dtype=float)
+                block = data[:cut]
+                try:
+                    arr = np.loadtxt(io.BytesIO(block), delimiter=",", usecols=use, ndmin=2, dtype=float)
+                    if arr.shape[1] != len(use) or block.count(b",") != (len(header) - 1) * len(arr):
+                        raise ValueError
+                except (ValueError, IndexError, UnicodeDecodeError):
+                    raise OutputError(_bad_row(path, block, line, len(header))) from None
+                line += len(arr)
                 yield names, arr
         yield names, np.zeros((0, len(use)))
+
+
+def _bad_row(path: str, block: bytes, line0: int, ncols: int) -> str:
+    """The message for the first row of ``block`` that is not ``ncols`` numbers (file and line named)."""
+    for i, raw in enumerate(block.split(b"\n")[:-1], start=line0 + 1):
+        try:
+            fields = raw.decode("ascii").split(",")
+            if len(fields) != ncols:
+                return f"{path} (line {i}): {len(fields)} fields, the header has {ncols}"
+            [float(v) for v in fields]
+        except UnicodeDecodeError:
+            return f"{path} (line {i}): not text (binary data); not a CSV written by this suite"
+        except ValueError:
+            return f"{path} (line {i}): not a row of numbers: {raw[:80].decode('ascii', 'replace')!r}"
+    return f"{path} (after line {line0}): unreadable rows"
 
 
 def read_csv(path: str, columns=None) -> dict:
@@ -456,6 +650,100 @@ def read_csv_decimated(path: str, columns, max_points: int = 20000) -> dict:
 
 
 # ------------------------------------------------------------ the folder
+def _is_run_status(path: str) -> bool:
+    """True when ``path`` is a regular file holding a run's status (a JSON object with ``complete``)."""
+    try:
+        if not stat.S_ISREG(os.lstat(path).st_mode):
+            return False
+        fd = open_nofollow(path, os.O_RDONLY)
+        with os.fdopen(fd, "rb") as f:
+            data = json.loads(f.read(1 << 24))
+    except (OSError, ValueError, OutputError):
+        return False
+    return isinstance(data, dict) and "complete" in data
+
+
+def _is_previous(path: str) -> bool:
+    """True when the folder ``path`` is a ``previous/`` a run made: its marker, or only run files (older runs)."""
+    names = os.listdir(path)
+    if PREVIOUS_MARKER in names:
+        return True
+    return all(n in RUN_FILES and stat.S_ISREG(os.lstat(os.path.join(path, n)).st_mode) for n in names)
+
+
+class FolderLock:
+    """Exclusive ownership of a folder by one process: ``.lock`` held with ``flock`` (freed by the kernel even on
+    SIGKILL), the holder (pid, host, start, command) written in it; never reached through a symbolic link.
+
+    Used by every run (:class:`RunOutput`) and every sweep for their ``--out``.
+    """
+
+    def __init__(self, folder: str, option: str = "--out", user: str = "run"):
+        self.folder, self.option, self.user = folder, option, user
+        self.path = os.path.join(folder, ".lock")
+        self._fd = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def acquire(self) -> None:
+        """Take the lock; raises :class:`OutputBusy` naming the holder, :class:`OutputError` for a planted link."""
+        import fcntl
+
+        if self._fd is not None:
+            return
+        path = self.path
+        for _ in range(10):
+            fd = open_nofollow(path, os.O_RDWR | os.O_CREAT)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    os.close(fd)
+                    raise
+                try:
+                    holder = os.read(fd, 4096).decode("utf-8", "replace").strip()
+                finally:
+                    os.close(fd)
+                raise OutputBusy(f"{self.option} {self.folder}: the folder is in use by another run or sweep ("
+                                 f"{holder or 'holder unknown'}); wait for it to end or choose another {self.option}"
+                                 ) from None
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                os.close(fd)
+                raise OutputError(f"{self.option} {self.folder}: .lock there is not a regular file; remove it")
+            try:
+                same = os.lstat(path).st_ino == os.fstat(fd).st_ino
+            except OSError:
+                same = False
+            if same:   # not unlinked by a run that released it meanwhile
+                os.ftruncate(fd, 0)
+                cmd = " ".join(os.path.basename(a) if i == 0 else a for i, a in enumerate(sys.argv))
+                _write_all(fd, f"pid {os.getpid()} on {socket.gethostname()}, started {_now()}: {cmd}\n".encode())
+                self._fd = fd
+                return
+            os.close(fd)
+        raise OutputBusy(f"{self.option} {self.folder}: could not lock the folder")
+
+    def release(self) -> None:
+        """Give up the folder (removes the lock file; safe to call twice)."""
+        if self._fd is not None:
+            try:
+                if os.lstat(self.path).st_ino == os.fstat(self._fd).st_ino:
+                    os.unlink(self.path)
+            except OSError:
+                pass
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self):
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+
 class RunOutput:
     """The output folder of one run for its lifetime (see the module docstring).
 
@@ -468,7 +756,7 @@ class RunOutput:
         self.out = out
         self.option = option
         self.energy_path = os.path.join(out, "energy.json")
-        self._lock_fd = None
+        self._lock = FolderLock(out, option)
         self.header = {}
         self.moved = []
 
@@ -477,50 +765,15 @@ class RunOutput:
 
     # -- lock --------------------------------------------------------------
     def _acquire(self) -> None:
-        import fcntl
-
-        path = os.path.join(self.out, ".lock")
-        for _ in range(10):
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError as exc:
-                if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                    os.close(fd)
-                    raise
-                try:
-                    holder = os.read(fd, 4096).decode("utf-8", "replace").strip()
-                finally:
-                    os.close(fd)
-                raise OutputBusy(f"{self.option} {self.out}: the folder is in use by another run ("
-                                 f"{holder or 'holder unknown'}); wait for it to end or choose another {self.option}"
-                                 ) from None
-            try:
-                same = os.path.exists(path) and os.stat(path).st_ino == os.fstat(fd).st_ino
-            except OSError:
-                same = False
-            if same:   # not unlinked by a run that released it meanwhile
-                os.ftruncate(fd, 0)
-                cmd = " ".join(os.path.basename(a) if i == 0 else a for i, a in enumerate(sys.argv))
-                os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}, started {_now()}: {cmd}\n".encode())
-                self._lock_fd = fd
-                return
-            os.close(fd)
-        raise OutputBusy(f"{self.option} {self.out}: could not lock the folder")
+        self._lock.acquire()
 
     def release(self) -> None:
         """Give up the folder (removes the lock file; safe to call twice)."""
-        if self._lock_fd is not None:
-            try:
-                os.unlink(os.path.join(self.out, ".lock"))
-            except OSError:
-                pass
-            os.close(self._lock_fd)
-            self._lock_fd = None
+        self._lock.release()
 
     @property
     def is_open(self) -> bool:
-        return self._lock_fd is not None
+        return self._lock.held
 
     # -- lifecycle -----------------------------------------------------------
     def open(self, header: dict) -> None:
@@ -539,20 +792,43 @@ class RunOutput:
             raise
 
     def _move_aside(self) -> None:
-        present = [f for f in RUN_FILES if os.path.lexists(os.path.join(self.out, f))]
-        tmps = [f for f in os.listdir(self.out) if f.endswith(".tmp")]
+        """Move the files of an earlier run into ``previous/`` (replacing an older ``previous/`` of a run).
+
+        Only files a run of this suite wrote move: the names of :data:`RUN_FILES`,
+        regular files (never a link), in a folder whose ``energy.json`` is a run's
+        status. Anything else in the way is refused with :class:`OutputError`
+        naming it; nothing is moved or deleted then.
+        """
+        out = self.out
+        present = [f for f in RUN_FILES if os.path.lexists(os.path.join(out, f))]
+        for f in present:
+            st = os.lstat(os.path.join(out, f))
+            if not stat.S_ISREG(st.st_mode):
+                kind = "a symbolic link" if stat.S_ISLNK(st.st_mode) else "not a regular file"
+                raise OutputError(f"{self.option} {out}: {f} there is {kind}, not a file a run wrote; remove it or "
+                                  f"choose another {self.option}")
+        tmps = [f for f in os.listdir(out) if f.endswith(".tmp") and f[:-4] in RUN_FILES + (".lock",)]
         for f in tmps:
-            os.unlink(os.path.join(self.out, f))
+            os.unlink(os.path.join(out, f))      # unlink never follows a link
         if not present:
             return
-        prev = os.path.join(self.out, "previous")
-        if os.path.isdir(prev) and not os.path.islink(prev):
+        if not _is_run_status(os.path.join(out, "energy.json")):
+            raise OutputError(f"{self.option} {out}: holds {', '.join(present)} but no energy.json of a run: these "
+                              f"files were not written by a run of this suite and are left alone; move them or choose "
+                              f"another {self.option}")
+        prev = os.path.join(out, "previous")
+        if os.path.lexists(prev):
+            st = os.lstat(prev)
+            if not stat.S_ISDIR(st.st_mode) or not _is_previous(prev):
+                what = ("a symbolic link" if stat.S_ISLNK(st.st_mode) else "a file" if not stat.S_ISDIR(st.st_mode)
+                        else "a folder that does not hold an earlier run's files")
+                raise OutputError(f"{self.option} {out}: previous there is {what}; a run moves the earlier results "
+                                  f"into previous/ and will not replace it: rename it or choose another {self.option}")
             shutil.rmtree(prev)
-        elif os.path.lexists(prev):
-            os.unlink(prev)
         os.mkdir(prev)
+        os.close(open_nofollow(os.path.join(prev, PREVIOUS_MARKER), os.O_WRONLY | os.O_CREAT | os.O_EXCL))
         for f in present:
-            os.replace(os.path.join(self.out, f), os.path.join(prev, f))
+            os.replace(os.path.join(out, f), os.path.join(prev, f))
         self.moved = present
 
     def update(self, **fields) -> None:
@@ -589,8 +865,45 @@ class RunOutput:
 
 
 # ---------------------------------------------------------------- signals
-_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+#: The signals every command ends on in the same documented way (status written, lock freed, exit 128 + N).
+HANDLED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+_SIGNALS = HANDLED_SIGNALS
 _state = {"depth": 0, "requested": None, "old": {}}
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP received outside a run's stepping (``signum``); handled like SIGINT's KeyboardInterrupt."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated(signum)
+
+
+def install_exit_signals() -> dict:
+    """Make SIGTERM and SIGHUP raise :class:`Terminated` (SIGINT raises KeyboardInterrupt) in the main thread, so
+    that every command, outside the runs' deferred stepping too, unwinds: files closed, locks freed, exit 128 + N.
+
+    Returns the previous handlers (for :func:`restore_signals`)."""
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for s in (signal.SIGTERM, signal.SIGHUP):
+            old[s] = signal.signal(s, _raise_terminated)
+    return old
+
+
+def restore_signals(old: dict) -> None:
+    """Put back the handlers :func:`install_exit_signals` replaced."""
+    for s, h in old.items():
+        signal.signal(s, h if h is not None else signal.SIG_DFL)
+
+
+def signal_number(exc: BaseException) -> int:
+    """The signal a KeyboardInterrupt stands for: its ``signum`` (:class:`Terminated`), else SIGINT."""
+    return int(getattr(exc, "signum", signal.SIGINT))
 
 
 def signal_name(signum) -> str:
@@ -601,7 +914,7 @@ def signal_name(signum) -> str:
 
 
 def stop_requested():
-    """The number of the first SIGINT/SIGTERM received inside :func:`deferred_signals`, else None."""
+    """The number of the first SIGINT/SIGTERM/SIGHUP received inside :func:`deferred_signals`, else None."""
     return _state["requested"]
 
 
@@ -616,7 +929,7 @@ def _handler(signum, frame):
 
 @contextmanager
 def deferred_signals():
-    """While active (outermost use, main thread), SIGINT/SIGTERM set :func:`stop_requested` instead of raising.
+    """While active (outermost use, main thread), SIGINT/SIGTERM/SIGHUP set :func:`stop_requested` instead of raising.
 
     Nested uses share the outermost one; in other threads this does nothing
     (signal handlers can only be installed by the main thread).

@@ -16,7 +16,7 @@ Every way a run can end leaves ``energy.json`` saying how and when
 
 * a failing FMU call, an unsolvable coupling or a numerical failure raises
   :class:`RunFailed` naming the unit, the call, the simulation time and the status;
-* SIGINT or SIGTERM (handled here, between macro steps, never inside a unit)
+* SIGINT, SIGTERM or SIGHUP (handled here, between macro steps, never inside a unit)
   finishes the current step and raises :class:`RunInterrupted`;
 * a write error (full disk) cuts the CSV back to its last complete row and
   raises :class:`RunFailed`.
@@ -36,7 +36,7 @@ from fmpy import read_model_description
 from .algorithms import AlgorithmError, Coupling, make_algorithm
 from .fmu import FmuCallError, FmuUnit
 from .lifecycle import (DEFAULT_MAX_STEPS, CsvWriter, OutputWriteError, RunOutput, TimeGrid, deferred_signals,
-                        read_csv, signal_name, stop_requested)
+                        read_csv, signal_name, signal_number, stop_requested)
 from .observers import HISTORY_COLUMNS, EnergyMonitor, Recorder, StepBuffer, WatchdogSettings, WatchdogStop
 from .system import Port, ScenarioError, SystemSpec, validate_against_fmus
 
@@ -52,7 +52,7 @@ class RunFailed(RuntimeError):
 
 
 class RunInterrupted(RunFailed):
-    """SIGINT or SIGTERM stopped the run after a complete macro step (``signum``, ``time``)."""
+    """SIGINT, SIGTERM or SIGHUP stopped the run after a complete macro step (``signum``, ``time``)."""
 
     def __init__(self, message, signum, time):
         super().__init__(message)
@@ -295,7 +295,7 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
     RunFailed
         An FMU call failed, the coupling could not be solved, a numerical
         failure or a write error; results so far are kept. :class:`RunInterrupted`
-        for SIGINT/SIGTERM.
+        for SIGINT/SIGTERM/SIGHUP.
     """
     algorithm = algorithm or spec.algorithm
     grid = TimeGrid(float(stop_time or spec.stop_time), float(step_size or spec.step_size), max_steps)
@@ -308,6 +308,9 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
     output = output or RunOutput(out)
     output.check()
     paths = paths or resolve_fmus(spec, fmu_dir, rebuild=rebuild)
+    from .fmu_check import check_fmus
+
+    check_fmus({name: paths[name] for name in spec.units})   # before the folder is taken: exit 2 naming the FMU
     infos = unit_infos(paths)
     problems = validate_against_fmus(spec, infos)
     if problems:
@@ -353,7 +356,8 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
         if step_control.mode != "fixed":   # the bond residuals choose the steps (explicit algorithms)
             from .step_control import EnergyStepController
 
-            ctrl = EnergyStepController(coupling, step_control, grid.h)
+            ctrl = EnergyStepController(coupling, step_control, grid.h,
+                                        history_path=os.path.join(out, "step_history.csv"))
             steps = _controlled_steps(alg, ctrl, grid)
         else:
             steps = _fixed_steps(alg, grid)
@@ -373,14 +377,15 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
     except _Stopped as exc:
         error = ("interrupted", f"interrupted by the user at t = {pos[1]:.10g} s ({signal_name(exc.signum)})", exc)
     except KeyboardInterrupt as exc:  # outside the main thread no handler is installed
-        error = ("interrupted", f"interrupted by the user at t = {pos[1]:.10g} s (SIGINT)", exc)
+        error = ("interrupted", f"interrupted by the user at t = {pos[1]:.10g} s "
+                                f"({signal_name(signal_number(exc))})", exc)
     except Exception as exc:  # noqa: BLE001 - recorded honestly in energy.json, then re-raised below
         error = ("failed", f"internal error: {type(exc).__name__}: {exc}", exc)
     finally:
         bar.close(pos[1])
         loop_end = _time.perf_counter()
         for closer in (buffer.flush if buffer else None, recorder.close if recorder else None,
-                       history.close if history else None):
+                       history.close if history else None, ctrl.close if ctrl else None):
             if closer is None:
                 continue
             try:
@@ -410,7 +415,7 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
         if isinstance(error[2], _Stopped):
             extra["signal"] = signal_name(error[2].signum)
         elif isinstance(error[2], KeyboardInterrupt):
-            extra["signal"] = "SIGINT"
+            extra["signal"] = signal_name(signal_number(error[2]))
     report = dict(monitor.report(), **extra) if monitor is not None else extra
     output.finish(report)
     energy = dict(output.header, **report)
@@ -418,7 +423,7 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
         return RunResult(out, energy, done, wall, alg.stats, True, monitor.history)
     where = f"results up to that time are in {out} (energy.json says \"status\": \"{status}\")"
     if status == "interrupted":
-        signum = error[2].signum if isinstance(error[2], _Stopped) else 2
+        signum = error[2].signum if isinstance(error[2], _Stopped) else signal_number(error[2])
         raise RunInterrupted(f"{error[1]}; {where}", signum, t_done)
     if isinstance(error[2], Exception) and not isinstance(
             error[2], (FmuCallError, AlgorithmError, OutputWriteError, WatchdogStop) + NUMERIC_ERRORS):
@@ -427,7 +432,7 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
 
 
 class _Stopped(Exception):
-    """Raised by the step loop, between steps, when SIGINT/SIGTERM was received."""
+    """Raised by the step loop, between steps, when SIGINT/SIGTERM/SIGHUP was received."""
 
     def __init__(self, signum):
         super().__init__(signum)

@@ -19,7 +19,6 @@ Energy monitor, per step of size h with held inputs and averaged outputs
 """
 from __future__ import annotations
 
-import json
 import math
 import sys
 from dataclasses import dataclass
@@ -419,10 +418,11 @@ class EnergyMonitor:
         }
 
     def write(self, path: str, extra: dict) -> dict:
+        from .lifecycle import write_json_atomic
+
         rep = self.report()
         rep.update(extra)
-        with open(path, "w") as f:
-            json.dump(rep, f, indent=1)
+        write_json_atomic(path, rep)
         return rep
 
 

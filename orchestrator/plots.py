@@ -8,10 +8,51 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+#: Values beyond this magnitude are clipped in a figure (a diverged run reaches 1e308; axis arithmetic overflows).
+PLOT_LIMIT = 1e150
+
+
+def _clip_lines(fig) -> None:
+    """Clip every line of ``fig`` to +-PLOT_LIMIT (non-finite values left out) and say so in the title."""
+    import warnings
+
+    for ax in fig.axes:
+        for line in ax.get_lines():
+            y = np.asarray(line.get_ydata(), dtype=float)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                y = np.where(np.isfinite(y), np.clip(y, -PLOT_LIMIT, PLOT_LIMIT), np.nan)
+            line.set_ydata(y)
+        ax.relim()
+        ax.autoscale_view()
+    if fig.axes:
+        ax = fig.axes[0]
+        ax.set_title(ax.get_title() + f"\n(values beyond +-{PLOT_LIMIT:.0e} clipped: the run diverged)", fontsize=9)
+
+
 def _save(fig, path):
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    """Save ``fig`` as PNG at ``path``: written beside and renamed, never through a symbolic link; a figure
+    whose values overflow the axis arithmetic (a diverged run) is drawn with them clipped instead of failing."""
+    import io
+    import warnings
+
+    from .lifecycle import write_text_nofollow
+
+    buf = io.BytesIO()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            try:
+                fig.tight_layout()
+                fig.savefig(buf, dpi=120, format="png")
+            except (OverflowError, ValueError, FloatingPointError):
+                buf = io.BytesIO()
+                _clip_lines(fig)
+                fig.tight_layout()
+                fig.savefig(buf, dpi=120, format="png")
+    finally:
+        plt.close(fig)
+    write_text_nofollow(path, buf.getvalue())
 
 
 #: Line styles for overlaid curves: the first wide and light, later ones narrower and on top, so that
@@ -138,13 +179,17 @@ def plot_frequency_responses(path, w, curves: dict):
     _save(fig, path)
 
 
-def plot_step_size(path, history: dict, rejections: dict, title: str):
-    """Accepted macro steps over time (log scale), rejected attempts marked, and the error estimate."""
+def plot_step_size(path, history: dict, rejections: dict, title: str, counts=None):
+    """Accepted macro steps over time (log scale), rejected attempts marked, and the error estimate.
+
+    ``counts``: (accepted, rejected) for the legend when the histories are decimated.
+    """
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     t = np.asarray(history["time"])
-    axes[0].semilogy(t, history["h"], lw=1.0, label=f"accepted ({len(t)})")
-    if rejections["time"]:
-        axes[0].semilogy(rejections["time"], rejections["h"], "rx", ms=4, label=f"rejected ({len(rejections['time'])})")
+    n_acc, n_rej = counts if counts is not None else (len(t), len(rejections["time"]))
+    axes[0].semilogy(t, history["h"], lw=1.0, label=f"accepted ({n_acc})")
+    if len(rejections["time"]):
+        axes[0].semilogy(rejections["time"], rejections["h"], "rx", ms=4, label=f"rejected ({n_rej})")
     axes[0].set_ylabel("macro step h [s]")
     axes[0].set_title(title)
     axes[0].grid(True, which="both", alpha=0.3)

@@ -228,13 +228,15 @@ def write_design_outputs(out: str, report: dict, d, plant, params: PlantParamete
     """design.json, the PNG figures and (when ``controller``) controller.json."""
     from .plots import plot_characteristic_values, plot_frequency_responses, plot_series
 
+    from .lifecycle import json_dumps, write_text_nofollow
+
     os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, "design.json"), "w") as f:
-        json.dump(report, f, indent=1)
+    # standard JSON (non-finite numbers null, flagged), written beside and renamed: never through a link
+    write_text_nofollow(os.path.join(out, "design.json"), json_dumps(report, indent=1))
     ctrl_path = os.path.join(out, "controller.json")
     if controller:
-        with open(ctrl_path, "w") as f:
-            json.dump(controller_to_dict(d.controller, params, controller_info(report)), f, indent=1)
+        write_text_nofollow(ctrl_path, json_dumps(controller_to_dict(d.controller, params, controller_info(report)),
+                                                  indent=1))
     elif os.path.exists(ctrl_path):
         os.remove(ctrl_path)     # never leave a controller from an earlier design looking current
     if len(d.mu):

@@ -8,7 +8,8 @@ import sys
 import numpy as np
 
 from .lifecycle import (DEFAULT_MAX_STEPS, RunOutput, TimeGrid, check_input_dir, check_output_dir, deferred_signals,
-                        read_csv, read_csv_decimated, sanitize_name, write_csv_columns)
+                        json_dumps, read_csv, read_csv_decimated, sanitize_name, signal_name, stop_requested,
+                        write_csv_columns)
 from .master import RunFailed, RunInterrupted, resolve_fmus, run_system, unit_infos
 from .summary import summarise_run, twin_path
 from .system import ScenarioError, load_scenario
@@ -80,12 +81,16 @@ def _post_process(out: str, spec, algorithm: str, h: float, step_control, args) 
     title = f"{spec.name} ({algorithm}, {'energy-controlled step' if variable else f'h = {h:g}'})"
     written = _plots(out, title)
     energy = _read_energy(out)
-    if variable and energy.get("step_control"):
+    steps_file = os.path.join(out, "step_history.csv")
+    if variable and energy.get("step_control") and os.path.exists(steps_file):
         from .plots import plot_step_size
 
-        sc = energy["step_control"]
-        plot_step_size(os.path.join(out, "step_size.png"), sc["history"], sc["rejections"],
-                       f"{spec.name} ({algorithm}, step tolerance {step_control.tolerance:g})")
+        hist = read_csv_decimated(steps_file, ["time", "h", "eps", "accepted"])
+        acc = hist["accepted"] > 0.5
+        plot_step_size(os.path.join(out, "step_size.png"), {k: hist[k][acc] for k in ("time", "h", "eps")},
+                       {k: hist[k][~acc] for k in ("time", "h", "eps")},
+                       f"{spec.name} ({algorithm}, step tolerance {step_control.tolerance:g})",
+                       counts=(energy["step_control"].get("accepted"), energy["step_control"].get("rejected")))
         written.append("step_size.png")
     results = os.path.join(out, "results.csv")
     if getattr(args, "output_interval", None) and os.path.exists(results):
@@ -127,7 +132,7 @@ def _report(spec, out: str, res, algorithm: str, h: float, figures: list, variab
 
 def run_scenario_cli(args) -> int:
     """``run``: exit 0 when complete, 1 when the run failed, 128 + signal number when interrupted."""
-    spec = load_scenario(args.scenario)
+    spec = load_scenario(args.scenario, getattr(args, "fmu_dir", None))
     twin_file = twin_path(spec)     # compare_with: its twin must exist before anything runs
     out = args.out or os.path.join("results", sanitize_name(spec.name))
     algorithm = args.algorithm or spec.algorithm
@@ -163,6 +168,11 @@ def run_scenario_cli(args) -> int:
                           file=sys.stderr)
                 return code
             _report(spec, out, res, algorithm, h, figures, step_control.mode == "energy")
+            if stop_requested() is not None:   # a signal while the figures were written: no twin, no summary
+                n = stop_requested()
+                print(f"{signal_name(n)}: stopped after the run (it is complete, see {out}/energy.json); the "
+                      "summary was not written", file=sys.stderr)
+                return 128 + n
             # the twin run, fig4.png and summary.json, while the folder is still ours
             code = summarise_run(spec, out, args, twin_file)
         finally:
@@ -266,7 +276,10 @@ def reference_scenario(args) -> int:
     spec = load_scenario(args.scenario)
     out = args.out if args.out != "results/reference" else os.path.join("results",
                                                                       f"{sanitize_name(spec.name)}_reference")
-    TimeGrid(float(args.stop_time or spec.stop_time), float(args.step_size or spec.step_size), limit_option=None)
+    from .cli import check_reference_grid
+
+    check_reference_grid(float(args.stop_time or spec.stop_time), float(args.step_size or spec.step_size),
+                         f" (scenario {args.scenario} and options)")
     check_output_dir(out, "--out", create=True)
     exact = monolithic_for_scenario(spec, "exact", args.stop_time, args.step_size)
     mid = monolithic_for_scenario(spec, "midpoint", args.stop_time, args.step_size)
@@ -340,7 +353,7 @@ def compare_cli(args) -> int:
     if not rows:
         raise ValueError(f"{args.run_dir} and {args.reference_dir} share no result columns")
     if args.json:
-        print(json.dumps(rows))
+        print(json_dumps(rows))      # standard JSON: non-finite deviations null, flagged in "nonfinite"
     else:
         r0 = rows[0]
         print(f"{r0['samples']} samples over 0 .. {r0['t_end']:g} s"

@@ -148,11 +148,24 @@ def export_ssp(spec: SystemSpec, paths: dict, out_file: str, step_size: float | 
         SubElement(SubElement(ann, "osp:Algorithm"), "osp:FixedStepAlgorithm", {"baseStepSize": repr(float(step_size))})
     if problems:
         raise ScenarioError(spec.path, problems)
+    from .lifecycle import open_nofollow
+
     os.makedirs(os.path.dirname(os.path.abspath(out_file)), exist_ok=True)
-    with zipfile.ZipFile(out_file, "w", zipfile.ZIP_DEFLATED) as z:
-        z.writestr("SystemStructure.ssd", b'<?xml version="1.0" encoding="UTF-8"?>\n' + tostring(root))
-        for name, path in paths.items():
-            z.write(path, f"resources/{os.path.basename(path)}")
+    tmp = f"{out_file}.tmp"
+    if os.path.islink(tmp):
+        os.unlink(tmp)
+    try:   # written beside, then renamed: never through a symbolic link, never a half-written archive
+        with os.fdopen(open_nofollow(tmp), "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
+            z.writestr("SystemStructure.ssd", b'<?xml version="1.0" encoding="UTF-8"?>\n' + tostring(root))
+            for name, path in paths.items():
+                z.write(path, f"resources/{os.path.basename(path)}")
+    except OSError as exc:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise OSError(exc.errno, exc.strerror, out_file) from None
+    os.replace(tmp, out_file)
     return out_file
 
 
@@ -172,7 +185,15 @@ def export_ssp_cli(args) -> int:
         print(f"  verified: at {known[0]:g} s libcosim's fixed-step result deviates from the exact monolithic "
               f"solution by at most {known[1]:.2g} rad (object.q_2) over 0 .. {spec.stop_time:g} s")
     if getattr(args, "verify", False):
-        ok = verify_fixed_step(spec, paths, h)
+        from .lifecycle import deferred_signals
+        from .master import RunInterrupted
+
+        with deferred_signals():
+            try:
+                ok = verify_fixed_step(spec, paths, h)
+            except RunInterrupted as exc:   # SIGINT/SIGTERM/SIGHUP: not a verdict on the step
+                print(f"verification interrupted: {exc}", file=sys.stderr)
+                return 128 + int(exc.signum)
         return 0 if ok else 1
     if warning:
         print(warning, file=sys.stderr)
@@ -199,18 +220,25 @@ def verify_fixed_step(spec, paths, h, out_dir=None) -> bool:
 
     Prints the energy created by the coupling and the watchdog's verdict; True when trustworthy.
     """
+    import shutil
     import tempfile
 
-    from .master import RunFailed, run_system
+    from .master import RunFailed, RunInterrupted, run_system
     from .observers import WatchdogSettings
 
+    own = out_dir is None
     out_dir = out_dir or tempfile.mkdtemp(prefix="ssp_verify_")
     try:
         r = run_system(spec, out_dir, algorithm="jacobi", step_size=h, progress=False, paths=paths,
                        watchdog=WatchdogSettings("stop"))
+    except RunInterrupted:     # a signal: the caller exits 128 + N, no verdict
+        raise
     except RunFailed as exc:
         print(f"verification FAILED: fixed-step coupling at h = {h:g} s is not trustworthy: {exc}", file=sys.stderr)
         return False
+    finally:
+        if own:
+            shutil.rmtree(out_dir, ignore_errors=True)
     w = r.energy["watchdog"]
     print(f"  verification: fixed step {h:g} s over 0 .. {spec.stop_time:g} s: energy created by the coupling "
           f"{r.energy['bond_residual_sum']:.3e} J (energy scale {r.energy['energy_scale']:.3e} J), watchdog {w['status']}")

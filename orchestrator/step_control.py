@@ -30,7 +30,12 @@ before the step) and retries with :math:`h\,\mathrm{clamp}(s/\varepsilon, r_{min
 The first step is 1/64 of the scenario's step. Step sizes are taken from the geometric grid :math:`h_{max} 2^{-j/8}` (rounded
 down), so the per-step-size caches of the units and of the clamp correction
 stay small; the last step is shortened to end exactly at the stop time.
-Results are recorded at the accepted steps (the actual time grid).
+Results are recorded at the accepted steps (the actual time grid). The step
+history (every accepted and rejected step: time, step, error estimate) goes to
+``step_history.csv`` a block of rows at a time (:data:`STEP_HISTORY_COLUMNS`;
+``accepted`` 1 with the step's end time, 0 with a rejected step's start time),
+so a run's memory does not grow with its length; ``energy.json`` holds the
+summary (counts, smallest and largest step) and the file's name.
 """
 from __future__ import annotations
 
@@ -41,7 +46,13 @@ import numpy as np
 
 from .observers import bond_energy
 
-__all__ = ["STEP_CONTROLS", "StepControlSettings", "step_control_settings", "EnergyStepController"]
+__all__ = ["STEP_CONTROLS", "StepControlSettings", "step_control_settings", "EnergyStepController",
+           "STEP_HISTORY_COLUMNS", "STEP_HISTORY_FILE", "read_step_history"]
+
+#: Columns of step_history.csv, one row per tried step.
+STEP_HISTORY_COLUMNS = ("time", "h", "eps", "accepted")
+#: The step history's file in the run folder.
+STEP_HISTORY_FILE = "step_history.csv"
 
 STEP_CONTROLS = ("fixed", "energy")
 LEVELS_PER_OCTAVE = 8
@@ -104,9 +115,12 @@ class EnergyStepController:
     settings : StepControlSettings
     h0 : float
         First step (the scenario's step size, limited to [h_min, h_max]).
+    history_path : str, optional
+        Write the step history there (:data:`STEP_HISTORY_COLUMNS`, memory O(block)); without it the
+        history is kept in the lists of :attr:`history` and :attr:`rejections`.
     """
 
-    def __init__(self, coupling, settings: StepControlSettings, h0: float):
+    def __init__(self, coupling, settings: StepControlSettings, h0: float, history_path: str | None = None):
         self.c = coupling
         self.s = settings
         self.h_max = settings.max_step if settings.max_step is not None else 2.0 * h0
@@ -125,8 +139,32 @@ class EnergyStepController:
         self.t = 0.0
         self.steps = 0
         self.rejected = 0
-        self.history = {"time": [], "h": [], "eps": []}
-        self.rejections = {"time": [], "h": [], "eps": []}
+        self.smallest = math.inf
+        self.largest = -math.inf
+        self.history_path = history_path
+        self._sink = None
+        if history_path is not None:
+            from .lifecycle import CsvWriter
+
+            self._sink = CsvWriter(history_path, STEP_HISTORY_COLUMNS)
+            self.history = self.rejections = None
+        else:
+            self.history = {"time": [], "h": [], "eps": []}
+            self.rejections = {"time": [], "h": [], "eps": []}
+
+    def _record(self, t, h, eps, accepted: bool) -> None:
+        if self._sink is not None:
+            self._sink.append((t, h, eps if math.isfinite(eps) else 1e300, 1.0 if accepted else 0.0))
+            return
+        d = self.history if accepted else self.rejections
+        d["time"].append(t)
+        d["h"].append(h)
+        d["eps"].append(eps)
+
+    def close(self) -> None:
+        """Write the queued history rows and close step_history.csv (safe to call twice)."""
+        if self._sink is not None:
+            self._sink.close()
 
     def _level(self, h: float) -> float:
         """Round h down onto the grid h_max 2^(-j/8), within [h_min, h_max]."""
@@ -177,9 +215,7 @@ class EnergyStepController:
         eps = self.error(t, h, U, Y0, Y1)
         if eps > 1.0 and s.reject and s.mode != "ecco" and h > self.h_min * (1 + 1e-9):
             self.rejected += 1
-            self.rejections["time"].append(t)
-            self.rejections["h"].append(h)
-            self.rejections["eps"].append(eps)
+            self._record(t, h, eps, False)
             gain = s.safety / eps if math.isfinite(eps) else s.min_change
             self.h = self._level(h * min(max(gain, s.min_change), 0.9))
             return False
@@ -212,20 +248,31 @@ class EnergyStepController:
     def _accept(self, t, h, eps, gain) -> bool:
         self.t = t + h
         self.steps += 1
-        self.history["time"].append(self.t)
-        self.history["h"].append(h)
-        self.history["eps"].append(eps)
+        self.smallest = min(self.smallest, h)
+        self.largest = max(self.largest, h)
+        self._record(self.t, h, eps, True)
         # grow from the controller's step, not from a shortened last step
         h_new = min(max(max(h, self.h) * gain, self.h_min), self.h_max)
         self.h = h_new if self.s.mode == "ecco" else self._level(h_new)
         return True
 
     def report(self) -> dict:
-        h = np.asarray(self.history["h"])
+        """The controller's summary; ``history``: the file name of the step history, or (no file) the lists."""
         return {"mode": self.s.mode, "tolerance": self.s.tolerance, "abs_tolerance": self.abs_tol,
                 "min_step": self.h_min, "max_step": self.h_max,
                 "gains": {"safety": self.s.safety, "kP": self.s.kP, "kI": self.s.kI,
                           "min_change": self.s.min_change, "max_change": self.s.max_change},
                 "accepted": self.steps, "rejected": self.rejected,
-                "smallest_step": float(h.min()) if h.size else None, "largest_step": float(h.max()) if h.size else None,
-                "history": self.history, "rejections": self.rejections}
+                "smallest_step": self.smallest if self.steps else None,
+                "largest_step": self.largest if self.steps else None,
+                **({"history": STEP_HISTORY_FILE} if self._sink is not None else
+                   {"history": self.history, "rejections": self.rejections})}
+
+
+def read_step_history(path: str) -> tuple[dict, dict]:
+    """``(accepted, rejected)`` steps of a step_history.csv: dicts of ``time``, ``h``, ``eps`` arrays."""
+    from .lifecycle import read_csv
+
+    d = read_csv(path)
+    acc = d["accepted"] > 0.5
+    return ({k: d[k][acc] for k in ("time", "h", "eps")}, {k: d[k][~acc] for k in ("time", "h", "eps")})

@@ -103,23 +103,25 @@ def _finite_or_none(v):
     return None if v is None or (isinstance(v, float) and not math.isfinite(v)) else v
 
 
-def _read_folder(folder: str) -> tuple[dict, dict]:
-    """(results.csv columns, energy.json) of a run folder."""
-    from .scenario_run import read_results
+def _read_folder(folder: str) -> tuple[str, dict]:
+    """(results.csv path, energy.json) of a run folder; the CSV is checked to hold the angular position at b."""
+    from .lifecycle import OutputError, iter_csv, restore_nonfinite
 
     csv_path, energy_path = os.path.join(folder, "results.csv"), os.path.join(folder, "energy.json")
     for path in (csv_path, energy_path):
         if not os.path.isfile(path):
             raise SummaryError(f"{path} does not exist")
     try:
-        res = read_results(csv_path)
         with open(energy_path) as f:
-            energy = json.load(f)
-    except (OSError, ValueError) as exc:
+            energy = restore_nonfinite(json.load(f))
+        next(iter_csv(csv_path, ["time", OUTPUT]))
+    except OutputError as exc:
+        if "no column" in str(exc):
+            raise SummaryError(f"{csv_path} has no 'time' and '{OUTPUT}' columns (the angular position at b)") from None
         raise SummaryError(f"cannot read the run in {folder}: {exc}") from None
-    if OUTPUT not in res or "time" not in res:
-        raise SummaryError(f"{csv_path} has no 'time' and '{OUTPUT}' columns (the angular position at b)")
-    return res, energy
+    except (OSError, ValueError) as exc:
+        raise SummaryError(f"cannot read the run in {folder}: {energy_path}: {exc}") from None
+    return csv_path, energy
 
 
 def _energy(energy: dict) -> dict:
@@ -129,13 +131,157 @@ def _energy(energy: dict) -> dict:
     return out
 
 
-def _metrics(t, y) -> dict:
-    m = response_metrics(t, y)
+# --------------------------------------------------- metrics streamed from the files (memory O(block))
+def _blocks(path: str, block_bytes: int = 1 << 20):
+    """(t, y) blocks of ``time`` and :data:`OUTPUT` of a results.csv, checked as :mod:`fmus.metrics` checks."""
+    from .lifecycle import iter_csv
+
+    last = -math.inf
+    for _, a in iter_csv(path, ["time", OUTPUT], block_bytes):
+        if not len(a):
+            continue
+        t, y = a[:, 0], a[:, 1]
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y))):
+            raise MetricsError(f"{path}: y or t contains non-finite values")
+        if t[0] <= last or np.any(np.diff(t) <= 0):
+            raise MetricsError(f"{path}: t must be strictly increasing")
+        last = float(t[-1])
+        yield t, y
+
+
+class _Settling:
+    """The settling time of :func:`fmus.metrics.settling_time`, fed block by block."""
+
+    def __init__(self, y_inf, band, scale):
+        self.y_inf, self.limit = y_inf, band * scale
+        self.value = None       # time of the sample after the last one outside the band
+        self.pending = False    # the last sample seen was outside the band
+        self.t0 = None
+
+    def feed(self, t, y):
+        if self.t0 is None:
+            self.t0 = float(t[0])
+        if self.pending:
+            self.value, self.pending = float(t[0]), False
+        outside = np.flatnonzero(np.abs(y - self.y_inf) > self.limit)
+        if outside.size:
+            last = int(outside[-1])
+            if last == len(t) - 1:
+                self.pending = True
+            else:
+                self.value = float(t[last + 1])
+
+    def result(self):
+        if self.pending:
+            return math.inf
+        return self.value if self.value is not None else self.t0
+
+
+def _streamed_response(path: str, block_bytes: int = 1 << 20) -> dict:
+    """:func:`fmus.metrics.response_metrics` of :data:`OUTPUT` in ``path``, in three passes over the file."""
+    n, t0, T, peak, peak_t, peak_abs = 0, None, None, 0.0, 0.0, -1.0
+    for t, y in _blocks(path, block_bytes):
+        if t0 is None:
+            t0 = float(t[0])
+        T = float(t[-1])
+        n += len(t)
+        k = int(np.argmax(np.abs(y)))
+        if abs(y[k]) > peak_abs:
+            peak_abs, peak, peak_t = float(abs(y[k])), float(y[k]), float(t[k])
+    if n < 2:
+        raise MetricsError(f"{path}: y needs at least 2 samples; got {n}")
+    half = t0 + (T - t0) / 2
+    acc, cnt = 0.0, 0
+    for t, y in _blocks(path, block_bytes):
+        sel = y[t >= half]
+        acc += float(sel.sum())
+        cnt += sel.size
+    y_inf = acc / cnt
+    scale = abs(y_inf) if y_inf != 0 else peak_abs
+    s2, s5 = _Settling(y_inf, 0.02, scale), _Settling(y_inf, 0.05, scale)
+    for t, y in _blocks(path, block_bytes):
+        s2.feed(t, y)
+        s5.feed(t, y)
+    return {"n": n, "t0": t0, "t_end": T, "half": half,
+            "metrics": {"peak": peak, "peak_time": peak_t, "final": y_inf, "settling_2": s2.result(),
+                        "settling_5": s5.result()}}
+
+
+def _row_aligned(run_path: str, twin_path_: str):
+    """(t_run, t_twin) blocks of equal length, row by row (the files' blocks hold different row counts)."""
+    twin = _blocks(twin_path_)
+    tt = np.zeros(0)
+    for t, _ in _blocks(run_path):
+        while len(tt) < len(t):
+            nxt = next(twin, None)
+            if nxt is None:
+                yield t[:len(tt)], tt
+                return
+            tt = np.concatenate([tt, nxt[0]])
+        yield t, tt[:len(t)]
+        tt = tt[len(t):]
+
+
+def _twin_on(run_path: str, twin_path_: str, same_grid: bool, block_bytes: int = 1 << 20):
+    """(t, y_run, y_twin) blocks: the twin's values on the run's times (linearly interpolated unless ``same_grid``)."""
+    twin = _blocks(twin_path_, block_bytes)
+    tt = ty = np.zeros(0)
+    done = False
+    for t, y in _blocks(run_path, block_bytes):
+        if same_grid:
+            while len(tt) < len(t) and not done:
+                nxt = next(twin, None)
+                if nxt is None:
+                    done = True
+                    break
+                tt, ty = np.concatenate([tt, nxt[0]]), np.concatenate([ty, nxt[1]])
+            yield t, y, ty[:len(t)]
+            tt, ty = tt[len(t):], ty[len(t):]
+            continue
+        while not done and (not len(tt) or tt[-1] < t[-1]):
+            nxt = next(twin, None)
+            if nxt is None:
+                done = True
+                break
+            tt, ty = np.concatenate([tt, nxt[0]]), np.concatenate([ty, nxt[1]])
+        yield t, y, np.interp(t, tt, ty)
+        keep = max(0, int(np.searchsorted(tt, t[-1])) - 1)    # the twin points before the run's next times
+        tt, ty = tt[keep:], ty[keep:]
+
+
+def _streamed_comparison(run_path, twin_path_, same_grid, half, block_bytes: int = 1 << 20) -> dict:
+    """:func:`fmus.metrics.comparison_metrics` (twin = open loop, run = closed loop) streamed, two passes."""
+    so = sc = 0.0
+    cnt = 0
+    for t, yc, yo in _twin_on(run_path, twin_path_, same_grid, block_bytes):
+        m = t >= half
+        so += float(yo[m].sum())
+        sc += float(yc[m].sum())
+        cnt += int(m.sum())
+    yo_inf, yc_inf = so / cnt, sc / cnt
+    vo = vc = do = dc = 0.0
+    n = 0
+    for t, yc, yo in _twin_on(run_path, twin_path_, same_grid, block_bytes):
+        m = t >= half
+        vo += float(((yo[m] - yo_inf) ** 2).sum())
+        vc += float(((yc[m] - yc_inf) ** 2).sum())
+        do += float(((yo - yo_inf) ** 2).sum())
+        dc += float(((yc - yc_inf) ** 2).sum())
+        n += len(t)
+    if vo == 0.0 or do == 0.0:
+        raise MetricsError("the open-loop response is constant: the ratios are undefined")
+    return {"tail_ratio": (vc / cnt) / (vo / cnt), "deviation_ratio": (dc / n) / (do / n)}
+
+
+def _metrics(m: dict) -> dict:
     return {k: _finite_or_none(v) for k, v in m.items()}
 
 
 def summary_from_folders(out: str, twin_folder: str | None = None, info: dict | None = None) -> dict:
     """The summary of the run in ``out`` (and of its twin in ``twin_folder``), computed from the files.
+
+    The figures are those of :mod:`fmus.metrics`, computed in a few passes over
+    the CSV files a block at a time (memory independent of the run's length).
 
     Returns
     -------
@@ -144,25 +290,24 @@ def summary_from_folders(out: str, twin_folder: str | None = None, info: dict | 
         ``compare_with`` (its ``theta_b`` and ``energy``) and ``comparison``
         (``tail_ratio``, ``deviation_ratio``: this run over the twin).
     """
-    res, energy = _read_folder(out)
-    t, y = res["time"], res[OUTPUT]
+    path, energy = _read_folder(out)
+    r = _streamed_response(path)
     summary = dict(info or {})
-    summary.update({"output": OUTPUT, "samples": int(t.size), "t_end": float(t[-1]), "theta_b": _metrics(t, y),
+    summary.update({"output": OUTPUT, "samples": r["n"], "t_end": r["t_end"], "theta_b": _metrics(r["metrics"]),
                     "energy": _energy(energy)})
     if twin_folder is not None:
-        tres, tenergy = _read_folder(twin_folder)
-        tt, ty = tres["time"], tres[OUTPUT]
-        tol = 1e-9 * max(1.0, abs(float(t[-1])))
-        same_grid = tt.shape == t.shape and np.abs(tt - t).max() <= tol
-        if not same_grid and (abs(tt[0] - t[0]) > tol or abs(tt[-1] - t[-1]) > tol):
-            raise SummaryError(f"{twin_folder}/results.csv covers [{tt[0]:g}, {tt[-1]:g}] s, but {out}/results.csv "
-                               f"covers [{t[0]:g}, {t[-1]:g}] s: the runs cannot be compared")
-        summary["compare_with"] = {"folder": os.path.relpath(twin_folder, out), "theta_b": _metrics(tt, ty),
+        tpath, tenergy = _read_folder(twin_folder)
+        tr = _streamed_response(tpath)
+        tol = 1e-9 * max(1.0, abs(r["t_end"]))
+        same_grid = tr["n"] == r["n"] and all(np.abs(t - tt).max() <= tol for t, tt in _row_aligned(path, tpath))
+        if not same_grid and (abs(tr["t0"] - r["t0"]) > tol or abs(tr["t_end"] - r["t_end"]) > tol):
+            raise SummaryError(f"{twin_folder}/results.csv covers [{tr['t0']:g}, {tr['t_end']:g}] s, but "
+                               f"{out}/results.csv covers [{r['t0']:g}, {r['t_end']:g}] s: the runs cannot be compared")
+        summary["compare_with"] = {"folder": os.path.relpath(twin_folder, out), "theta_b": _metrics(tr["metrics"]),
                                    "energy": _energy(tenergy)}
         # with step control the two runs may take different steps: compare on this run's times
-        ty_on_t = ty if same_grid else np.interp(t, tt, ty)
         try:
-            summary["comparison"] = comparison_metrics(t, ty_on_t, y)
+            summary["comparison"] = _streamed_comparison(path, tpath, same_grid, r["half"])
         except MetricsError as exc:
             summary["comparison"] = {"tail_ratio": None, "deviation_ratio": None, "undefined": str(exc)}
         if not same_grid:
@@ -222,10 +367,12 @@ def _caption(summary, names) -> str:
 
 def write_fig4(path: str, out: str, twin_folder: str, summary: dict, names=("closed loop", "open loop")) -> None:
     """Both responses of ``object.q_2`` overlaid, metrics in the legend, settings and ratios in the caption."""
+    from .lifecycle import read_csv_decimated
     from .plots import plot_comparison
-    from .scenario_run import read_results
 
-    run, twin = read_results(os.path.join(out, "results.csv")), read_results(os.path.join(twin_folder, "results.csv"))
+    # decimated (min and max of every bucket kept): the figure's memory does not grow with the run
+    run = read_csv_decimated(os.path.join(out, "results.csv"), ["time", OUTPUT])
+    twin = read_csv_decimated(os.path.join(twin_folder, "results.csv"), ["time", OUTPUT])
     t_end = summary["t_end"]
     plot_comparison(path, run["time"], twin[OUTPUT], run[OUTPUT], t_open=twin["time"],
                     open_label=_label(names[1], summary["compare_with"]["theta_b"], t_end),
@@ -286,7 +433,7 @@ def summarise_run(spec, out: str, args, twin_file: str | None = None) -> int:
     None). Returns the exit code: 0, or 1 when the twin is missing or its run failed, or the folder
     cannot be summarised (with a one-line reason on stderr; everything written so far is kept).
     """
-    from .master import RunFailed
+    from .master import RunFailed, RunInterrupted
     from .system import ScenarioError
 
     info = {"scenario": spec.name, "description": spec.description,
@@ -305,6 +452,9 @@ def summarise_run(spec, out: str, args, twin_file: str | None = None) -> int:
     if twin_file is not None:
         try:
             twin, twin_folder = run_twin(spec, twin_file, out, args)
+        except RunInterrupted as exc:   # a signal during the twin: the same exit as for the run itself
+            print(f"{exc}", file=sys.stderr)
+            return 128 + int(exc.signum)
         except (RunFailed, ScenarioError) as exc:
             twin_error = f"the twin run ({os.path.basename(twin_file)}) failed: {exc}"
             print(f"error: {twin_error}", file=sys.stderr)
@@ -320,10 +470,10 @@ def summarise_run(spec, out: str, args, twin_file: str | None = None) -> int:
     if twin_error is not None:
         summary["compare_with_error"] = twin_error     # no comparison: the summary says why
     summary["warnings"] = _warnings(summary)
+    from .lifecycle import json_dumps, write_text_nofollow
+
     path = os.path.join(out, "summary.json")
-    with open(path + ".tmp", "w") as f:               # write, then rename: never a half-written summary
-        json.dump(summary, f, indent=1)
-    os.replace(path + ".tmp", path)
+    write_text_nofollow(path, json_dumps(summary, indent=1) + "\n")   # write, then rename; standard JSON
     if twin is not None:
         names = (spec.name, twin.name)
         write_fig4(os.path.join(out, "fig4.png"), out, twin_folder, summary, names)

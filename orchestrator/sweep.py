@@ -99,7 +99,12 @@ MARGINAL = 0.03
 
 
 class SweepInterrupted(RuntimeError):
-    """The user interrupted the sweep; completed samples are kept in OUT/records.jsonl."""
+    """The user interrupted the sweep (SIGINT, SIGTERM or SIGHUP: ``signum``); completed samples are kept in
+    OUT/records.jsonl, the table and sweep.json ("status": "interrupted") are written and the folder is freed."""
+
+    def __init__(self, message, signum=2):
+        super().__init__(message)
+        self.signum = int(signum)
 
 
 # ============================================================== metric helpers
@@ -190,14 +195,12 @@ def monolithic(spec, params, controller, stop: float, h: float) -> dict:
     x = np.concatenate([plant.from_physical(_initial_state(plant, spec, beam, obj), "eliminated"),
                         np.zeros(sys.nstates - nz)])
     Phi, Gam = ExactStepper(sys).matrices(float(h))
-    GU = U @ Gam.T
-    X = np.empty((steps + 1, x.size))
-    X[0] = x
-    for k in range(steps):
-        x = Phi @ x + GU[k]
-        X[k + 1] = x
     rows = plant.output_rows("constrained", ("theta_b", "q_b", "v_b", "w_b")) @ plant.to_physical("eliminated")
-    Y = X[:, :nz] @ rows.T
+    Y = np.empty((steps + 1, rows.shape[0]))      # only the outputs are kept (memory O(steps x 4))
+    Y[0] = rows @ x[:nz]
+    for k in range(steps):
+        x = Phi @ x + Gam @ U[k]
+        Y[k + 1] = rows @ x[:nz]
     return {"time": t, "q_2": Y[:, 0], "q_1": Y[:, 1], "v": Y[:, 2], "w": Y[:, 3]}
 
 
@@ -477,8 +480,10 @@ def run_sample(sample: dict, scenario: tuple, nominal: dict, plant_fmus: dict | 
                     sys.path[:] = saved_path
                 csv_path = os.path.join(out, "results.csv")
                 cols = read_results(csv_path) if os.path.exists(csv_path) else {}
+                from .lifecycle import restore_nonfinite
+
                 with open(os.path.join(out, "energy.json")) as f:
-                    energy = json.load(f)
+                    energy = restore_nonfinite(json.load(f))
                 if keep == "all" or (keep == "failures" and failure is not None):
                     series = open(csv_path).read() if os.path.exists(csv_path) else None
                 rec.update(cosim_metrics(cols, energy, obj, twin, failure))
@@ -599,17 +604,78 @@ class _Progress:
             self.bar.close()
 
 
-def _read_records(path: str) -> dict:
-    """key -> record from records.jsonl (a line cut short by a crash is ignored)."""
-    out = {}
-    if os.path.exists(path):
-        with open(path) as f:
-            for line in f:
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                out[rec["key"]] = rec
+#: Types of the record fields (other fields: axis values, checked against the sweep's samples)
+_BOOL_FIELDS = {"stable", "stable_cosim", "stable_eigen", "controller_passive"}
+_STR_FIELDS = {"key", "design", "status", "error", "stable_by", "plant_fingerprint", "controller_plant_fingerprint",
+               "algorithm", "worker"}
+_INT_FIELDS = {"index", "steps"}
+_STATUSES = ("ok", "failed", "error")
+
+
+def _record_problem(rec, samples: dict):
+    """Why a record read back from records.jsonl is not one this sweep wrote (None: it is)."""
+    if not isinstance(rec, dict):
+        return "not a JSON object"
+    key = rec.get("key")
+    if not isinstance(key, str) or key not in samples:
+        return f"key {key!r} is not a sample of this sweep"
+    s = samples[key]
+    if rec.get("index") != s.index or isinstance(rec.get("index"), bool):
+        return f"index {rec.get('index')!r} is not the index {s.index} of sample {key}"
+    if rec.get("status") not in _STATUSES:
+        return f"status {rec.get('status')!r} is not one of {', '.join(_STATUSES)}"
+    for k, v in rec.items():
+        if v is None or k.startswith("axis:") or k == "nonfinite":
+            continue
+        if k in _BOOL_FIELDS and not isinstance(v, bool):
+            return f"{k} = {v!r} is not true/false"
+        if k in _STR_FIELDS and not isinstance(v, str):
+            return f"{k} = {v!r} is not a string"
+        if k in _INT_FIELDS and (isinstance(v, bool) or not isinstance(v, int)):
+            return f"{k} = {v!r} is not an integer"
+        if k in COLUMNS and k not in _BOOL_FIELDS | _STR_FIELDS | _INT_FIELDS and (
+                isinstance(v, bool) or not isinstance(v, (int, float))):
+            return f"{k} = {v!r} is not a number"
+    for a, v in s.axes.items():
+        if rec.get(f"axis:{a}") != v and not (isinstance(v, float) and isinstance(rec.get(f"axis:{a}"), (int, float))
+                                              and math.isclose(rec[f"axis:{a}"], v, rel_tol=1e-15)):
+            return f"axis {a} = {rec.get(f'axis:{a}')!r} is not the sample's value {v!r}"
+    return None
+
+
+def _read_records(path: str, samples: dict | None = None, warn=None) -> dict:
+    """key -> record from records.jsonl, each checked against the sweep's samples (``samples``: key -> Sample).
+
+    A line cut short by a crash is ignored; a line that is not a record this
+    sweep wrote (tampered, random bytes, another sweep's) is left out and its
+    sample is run again, with one warning naming the file and the lines.
+    """
+    from .lifecycle import restore_nonfinite
+
+    out, bad = {}, []
+    if not os.path.exists(path):
+        return out
+    with open(path, "rb") as f:
+        lines = f.read().split(b"\n")
+    for i, raw in enumerate(lines, start=1):
+        if not raw.strip():
+            continue
+        try:
+            rec = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            if i < len(lines):     # not the last, possibly cut line
+                bad.append((i, "not a JSON record"))
+            continue
+        why = _record_problem(rec, samples) if samples is not None else (
+            None if isinstance(rec, dict) and isinstance(rec.get("key"), str) else "not a record")
+        if why:
+            bad.append((i, why))
+            continue
+        out[rec["key"]] = restore_nonfinite(rec)
+    if bad and warn is not None:
+        shown = "; ".join(f"line {i}: {why}" for i, why in bad[:3])
+        warn(f"warning: {path}: {len(bad)} line(s) are not records of this sweep and are ignored (their samples "
+             f"run again): {shown}" + (" ..." if len(bad) > 3 else ""))
     return out
 
 
@@ -647,20 +713,157 @@ def local_cluster(n: int):
     return Client(cluster), cluster
 
 
+#: Seconds a scheduler has to accept the connection and greet (Dask schedulers greet at once).
+HANDSHAKE_TIMEOUT = 10.0
+#: Resident memory one sweep worker needs (measured: 250-400 MiB with pythonfmu units, docs/sweeps.md).
+WORKER_MEMORY = 512 * 2 ** 20
+
+
+class SweepOptionError(SweepError):
+    """A command-line option of ``sweep`` cannot be used (one line naming it and the allowed range; exit 2)."""
+
+    def __init__(self, option, message):
+        super().__init__(option, [message])
+
+    def __str__(self):
+        return self.problems[0]
+
+
+class SchedulerError(SweepOptionError):
+    """``--scheduler`` does not lead to a Dask scheduler (the message names the address and what answered)."""
+
+    def __init__(self, message):
+        super().__init__("--scheduler", message)
+
+
+def _scheduler_address(scheduler: str) -> str:
+    """The address of ``--scheduler`` (a URL, or read from a scheduler file); SchedulerError naming the file."""
+    if "://" in scheduler and not os.path.exists(scheduler):
+        return scheduler
+    if not os.path.isfile(scheduler):
+        raise SchedulerError(f"--scheduler must be tcp://host:port or an existing scheduler file; got {scheduler!r}")
+    try:
+        with open(scheduler, "rb") as f:
+            info = json.loads(f.read(1 << 20).decode("utf-8"))
+        address = info["address"]
+        if not isinstance(address, str) or "://" not in address:
+            raise ValueError(f"address {address!r}")
+    except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise SchedulerError(f"--scheduler {scheduler}: not a Dask scheduler file (JSON with \"address\": "
+                             f"\"tcp://host:port\"): {type(exc).__name__}: {exc}") from None
+    return address
+
+
+def probe_scheduler(address: str, timeout: float | None = None, shown: str | None = None) -> None:
+    """Check that a Dask scheduler listens at ``tcp://host:port`` within ``timeout`` seconds.
+
+    A Dask scheduler sends its handshake (msgpack: ``compression``,
+    ``python``, ``pickle-protocol``) as soon as it accepts a connection. An
+    address that refuses, does not answer, accepts and stays silent, or
+    answers something else (an HTTP server, asked once) is a
+    :class:`SchedulerError` naming the address and what answered.
+    """
+    import socket
+    from urllib.parse import urlsplit
+
+    timeout = HANDSHAKE_TIMEOUT if timeout is None else float(timeout)
+    label = f"--scheduler {shown or address}"
+    u = urlsplit(address)
+    if u.scheme not in ("tcp", "tls"):
+        return       # other transports (ucx, ws): left to Dask's own timeout
+    host, port = u.hostname, u.port
+    if not host or port is None:
+        raise SchedulerError(f"{label}: needs host and port (tcp://host:port)")
+    try:
+        sock = socket.create_connection((host, port), timeout=timeout)
+    except socket.timeout:
+        raise SchedulerError(f"{label}: no answer from {host}:{port} within {timeout:g} s (nothing accepted the "
+                             "connection)") from None
+    except OSError as exc:
+        raise SchedulerError(f"{label}: cannot connect to {host}:{port}: {exc.strerror or exc}") from None
+    with sock:
+        if u.scheme == "tls":
+            return   # the TLS handshake comes first; Dask's timeout covers the rest
+        sock.settimeout(timeout)
+        try:
+            greeting = sock.recv(256)
+        except socket.timeout:
+            greeting = None
+        except OSError as exc:
+            raise SchedulerError(f"{label}: {host}:{port} accepted the connection, then failed: "
+                                 f"{exc.strerror or exc}") from None
+        if greeting and (b"pickle-protocol" in greeting or b"compression" in greeting):
+            return
+        if greeting == b"":
+            raise SchedulerError(f"{label}: {host}:{port} accepted the connection and closed it without a word "
+                                 "(not a Dask scheduler)")
+        if greeting is None:    # silent: ask as HTTP once, to say what is listening
+            try:
+                sock.settimeout(min(2.0, timeout))
+                sock.sendall(b"HEAD / HTTP/1.0\r\n\r\n")
+                greeting = sock.recv(256)
+            except OSError:
+                greeting = None
+            if not greeting:
+                raise SchedulerError(f"{label}: {host}:{port} accepted the connection but sent nothing within "
+                                     f"{timeout:g} s (a Dask scheduler greets at once): not a Dask scheduler")
+        first = greeting.split(b"\n", 1)[0].strip().decode("ascii", "replace")[:80]
+        what = f"an HTTP server answered ({first!r})" if greeting.startswith(b"HTTP/") else f"it answered {first!r}"
+        raise SchedulerError(f"{label}: {host}:{port} is not a Dask scheduler: {what}")
+
+
+def max_workers() -> tuple[int, str]:
+    """The most local worker processes this machine can run: ``(n, why)`` (cores, and memory per worker)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    avail = None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        pass
+    if avail is None:
+        try:
+            avail = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+        except (ValueError, OSError, AttributeError):
+            avail = None
+    by_mem = max(1, avail // WORKER_MEMORY) if avail else cores
+    n = max(1, min(cores, by_mem))
+    why = (f"{cores} core(s) for this process and {avail / 2 ** 30:.1f} GiB of available memory at "
+           f"{WORKER_MEMORY / 2 ** 20:.0f} MiB per worker" if avail else f"{cores} core(s)")
+    return n, why
+
+
+def check_workers(workers: int | None) -> int:
+    """``--workers`` within 1 .. :func:`max_workers` (default: that maximum); SweepError naming the bound."""
+    n, why = max_workers()
+    if workers is None:
+        return n
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise SweepOptionError("--workers", f"--workers must be an integer >= 1; got {workers!r}")
+    if workers > n:
+        raise SweepOptionError("--workers", f"--workers {workers}: this machine can run at most {n} sweep worker "
+                                            f"process(es) ({why}); use --workers {n} or fewer, or --scheduler for a "
+                                            "cluster")
+    return workers
+
+
 def _client(scheduler: str | None, workers: int | None):
     from dask.distributed import Client
 
     if scheduler:
-        if not os.path.exists(scheduler) and "://" not in scheduler:
-            raise SweepError("--scheduler", [f"--scheduler must be tcp://host:port or an existing scheduler file; "
-                                             f"got {scheduler!r}"])
+        address = _scheduler_address(scheduler)
+        probe_scheduler(address, shown=scheduler if address == scheduler else f"{scheduler} ({address})")
         try:
-            if os.path.exists(scheduler):
-                return Client(scheduler_file=scheduler, timeout="30s"), None
-            return Client(scheduler, timeout="30s"), None
-        except (OSError, TimeoutError) as exc:
-            raise RuntimeError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc})") from None
-    return local_cluster(workers or os.cpu_count() or 1)
+            return Client(address, timeout=f"{HANDSHAKE_TIMEOUT:g}s"), None
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise SchedulerError(f"--scheduler {scheduler}: cannot reach the Dask scheduler at {address} "
+                                 f"({type(exc).__name__}: {exc})") from None
+    return local_cluster(check_workers(workers))
 
 
 def run_sweep(spec: SweepSpec, out: str, scheduler: str | None = None, workers: int | None = None,
@@ -686,23 +889,71 @@ def run_sweep(spec: SweepSpec, out: str, scheduler: str | None = None, workers: 
     SweepInterrupted
         Interrupted by the user (or ``stop_after``); completed samples are kept.
     """
+    from .lifecycle import FolderLock, check_output_dir
+
+    check_output_dir(out, "--out", create=True)
+    lock = FolderLock(out, "--out", "sweep")
+    lock.acquire()        # a second sweep (or a run) into this folder is refused: OutputBusy names the holder
+    try:
+        with _sweep_signals():
+            return _run_locked(spec, out, scheduler, workers, progress, client, stop_after)
+    finally:
+        lock.release()
+
+
+class _sweep_signals:
+    """SIGTERM and SIGHUP interrupt the sweep's client like SIGINT (the client runs no unit code), main thread only."""
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        from .lifecycle import _raise_terminated
+
+        self.old = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGHUP):
+                self.old[sig] = signal.signal(sig, _raise_terminated)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        for sig, h in self.old.items():
+            signal.signal(sig, h if h is not None else signal.SIG_DFL)
+
+
+def _write_nofollow(path: str, text: str) -> None:
+    from .lifecycle import write_text_nofollow
+
+    write_text_nofollow(path, text)
+
+
+def _run_locked(spec, out, scheduler, workers, progress, client, stop_after) -> dict:
+    """:func:`run_sweep` in its locked folder."""
     from dask.distributed import as_completed
 
-    os.makedirs(out, exist_ok=True)
+    from .lifecycle import (Terminated, deferred_signals, json_dumps, open_nofollow, signal_name, signal_number,
+                            stop_requested)
+
     state_path = os.path.join(out, "sweep_state.json")
     if os.path.exists(state_path):
-        with open(state_path) as f:
-            old = json.load(f)
+        try:
+            with open(state_path, "rb") as f:
+                old = json.loads(f.read(1 << 20).decode("utf-8"))
+            if not isinstance(old, dict):
+                raise ValueError("not a JSON object")
+        except (OSError, ValueError) as exc:
+            raise SweepError(out, [f"--out {out}: {state_path} is not a sweep's state file ({exc}); choose another "
+                                   "--out or delete the folder"]) from None
         if old.get("digest") != spec.digest:
             raise SweepError(out, [f"--out {out} holds the results of a different sweep ({old.get('name')}, digest "
                                    f"{old.get('digest')}; this one is {spec.digest}): choose another --out or "
                                    "delete the folder"])
-    with open(state_path, "w") as f:
-        json.dump({"name": spec.name, "digest": spec.digest, "samples": len(spec.samples)}, f)
+    _write_nofollow(state_path, json.dumps({"name": spec.name, "digest": spec.digest, "samples": len(spec.samples)}))
     rec_path = os.path.join(out, "records.jsonl")
-    records = _read_records(rec_path)
-    wanted = {s.key for s in spec.samples}
-    records = {k: r for k, r in records.items() if k in wanted}
+    by_key = {s.key: s for s in spec.samples}
+    records = _read_records(rec_path, by_key, warn=lambda m: print(m, file=sys.stderr))
     todo = [s for s in spec.samples if s.key not in records]
     cosim_idx = _cosim_indices(spec)
     fmu_dir = os.path.join(out, "fmus")
@@ -711,58 +962,65 @@ def run_sweep(spec: SweepSpec, out: str, scheduler: str | None = None, workers: 
     cluster = None
     interrupted = None
     n_workers = None
+    prog = None
+    futures = {}
     try:
         if todo:
             if own:
-                client, cluster = _client(scheduler, workers)
+                with deferred_signals():     # a signal while the cluster starts: acted on once it is whole
+                    client, cluster = _client(scheduler, workers)
+                if stop_requested() is not None:
+                    raise Terminated(stop_requested())
             n_workers = len(client.scheduler_info().get("workers", {}))
             prog = _Progress(len(spec.samples), len(records)) if progress else None
             futures, new = _submit(client, spec, todo, cosim_idx, fmu_dir), 0
-            with open(rec_path, "a") as sink:
-                try:
-                    for fut in as_completed(futures):
-                        s = futures[fut]
-                        try:
-                            rec = fut.result()
-                        except Exception as exc:  # noqa: BLE001 - a worker died or a task could not run
-                            rec = {"index": s.index, "key": s.key, "design": s.design_label, "status": "error",
-                                   "error": f"{type(exc).__name__}: {exc}".replace("\n", " ")}
-                            rec.update({f"axis:{k}": v for k, v in s.axes.items()})
-                        series = rec.pop("series", None)
-                        if series is not None:
-                            sd = os.path.join(out, "series")
-                            os.makedirs(sd, exist_ok=True)
-                            with open(os.path.join(sd, f"sample{s.index:05d}.csv"), "w") as f:
-                                f.write(series)
-                            with open(os.path.join(sd, f"sample{s.index:05d}.toml"), "w") as f:
-                                f.write(sample_scenario_text(spec, s))
-                        sink.write(json.dumps(rec) + "\n")
-                        sink.flush()
-                        os.fsync(sink.fileno())
-                        records[s.key] = rec
-                        del futures[fut]
-                        if prog:
-                            prog.update(rec["status"] != "ok")
-                        new += 1
-                        if stop_after is not None and new >= stop_after:
-                            raise KeyboardInterrupt
-                except KeyboardInterrupt:
-                    interrupted = SweepInterrupted(
-                        f"sweep interrupted after {len(records)} of {len(spec.samples)} samples; rerun the same "
-                        f"command with --out {out} to resume (completed samples are not rerun)")
-                    for fut in list(futures):
-                        fut.cancel()
-                finally:
+            sink = os.fdopen(open_nofollow(rec_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND), "w")
+            with sink:
+                for fut in as_completed(futures):
+                    s = futures[fut]
+                    try:
+                        rec = fut.result()
+                    except Exception as exc:  # noqa: BLE001 - a worker died or a task could not run
+                        rec = {"index": s.index, "key": s.key, "design": s.design_label, "status": "error",
+                               "error": f"{type(exc).__name__}: {exc}".replace("\n", " ")}
+                        rec.update({f"axis:{k}": v for k, v in s.axes.items()})
+                    series = rec.pop("series", None)
+                    if series is not None:
+                        sd = os.path.join(out, "series")
+                        os.makedirs(sd, exist_ok=True)
+                        _write_nofollow(os.path.join(sd, f"sample{s.index:05d}.csv"), series)
+                        _write_nofollow(os.path.join(sd, f"sample{s.index:05d}.toml"), sample_scenario_text(spec, s))
+                    sink.write(json_dumps(rec) + "\n")
+                    sink.flush()
+                    os.fsync(sink.fileno())
+                    records[s.key] = rec
+                    del futures[fut]
                     if prog:
-                        prog.close()
+                        prog.update(rec["status"] != "ok")
+                    new += 1
+                    if stop_after is not None and new >= stop_after:
+                        raise KeyboardInterrupt
+    except KeyboardInterrupt as exc:
+        n = signal_number(exc)
+        interrupted = SweepInterrupted(
+            f"sweep interrupted ({signal_name(n)}) after {len(records)} of {len(spec.samples)} samples; rerun the "
+            f"same command with --out {out} to resume (completed samples are not rerun)", n)
+        for fut in list(futures):
+            try:
+                fut.cancel()
+            except Exception:  # noqa: BLE001 - the client may be closing already
+                pass
     finally:
-        if own and client is not None:
-            client.close()
-        if cluster is not None:
-            cluster.close()
+        if prog:
+            prog.close()
+        with deferred_signals():         # the client and the cluster are closed whole, whatever arrives
+            for closer in ((client.close if own and client is not None else None),
+                           (cluster.close if cluster is not None else None)):
+                if closer is not None:
+                    closer()
     wall = time.perf_counter() - started
     summary = write_outputs(spec, out, records, complete=interrupted is None, wall=wall, workers=n_workers,
-                            ran=len(todo))
+                            ran=len(todo), interrupted=interrupted)
     if interrupted is not None:
         raise interrupted
     return summary
@@ -794,9 +1052,7 @@ def _cached_or_submit(client, fmu_dir: str, tag: str, names, fn, *args):
         if isinstance(res, dict):
             os.makedirs(d, exist_ok=True)
             for n, data in res.items():
-                with open(paths[n] + ".part", "wb") as fh:
-                    fh.write(data)
-                os.replace(paths[n] + ".part", paths[n])
+                _write_nofollow_bytes(paths[n], data)     # beside and renamed, never through a link
     fut.add_done_callback(store)
     return fut
 
@@ -847,14 +1103,22 @@ def _table(spec: SweepSpec, records: dict) -> tuple:
     return cols, rows
 
 
-def write_outputs(spec: SweepSpec, out: str, records: dict, complete: bool, wall: float, workers, ran: int) -> dict:
-    """sweep.csv, sweep.parquet (with pyarrow), sweep.json and the figures, from the records so far."""
+def write_outputs(spec: SweepSpec, out: str, records: dict, complete: bool, wall: float, workers, ran: int,
+                  interrupted=None) -> dict:
+    """sweep.csv, sweep.parquet (with pyarrow), sweep.json and the figures, from the records so far.
+
+    Every file is written beside and renamed (never through a symbolic link); sweep.json says
+    ``"status"``: ``complete``, ``incomplete`` or ``interrupted`` (with ``"signal"``).
+    """
+    from .lifecycle import json_dumps, signal_name
+
     cols, rows = _table(spec, records)
-    with open(os.path.join(out, "sweep.csv"), "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow([c.replace("axis:", "") for c in cols])
-        for r in rows:
-            w.writerow(["" if r.get(c) is None else r.get(c) for c in cols])
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow([c.replace("axis:", "") for c in cols])
+    for r in rows:
+        w.writerow(["" if r.get(c) is None else r.get(c) for c in cols])
+    _write_nofollow(os.path.join(out, "sweep.csv"), buf.getvalue())
     files = ["sweep.csv"]
     try:
         import pyarrow as pa
@@ -871,7 +1135,9 @@ def write_outputs(spec: SweepSpec, out: str, records: dict, complete: bool, wall
             else:
                 table[c.replace("axis:", "")] = pa.array([None if v is None else str(v) for v in vals],
                                                          type=pa.string())
-        pq.write_table(pa.table(table), os.path.join(out, "sweep.parquet"))
+        sink = pa.BufferOutputStream()
+        pq.write_table(pa.table(table), sink)
+        _write_nofollow_bytes(os.path.join(out, "sweep.parquet"), sink.getvalue().to_pybytes())
         files.append("sweep.parquet")
     except ImportError:
         pass
@@ -881,9 +1147,18 @@ def write_outputs(spec: SweepSpec, out: str, records: dict, complete: bool, wall
     except Exception as exc:  # noqa: BLE001 - a figure problem must not lose the table
         summary["figure_error"] = f"{type(exc).__name__}: {exc}"
     summary["files"] = files + ["sweep.json", "records.jsonl"]
-    with open(os.path.join(out, "sweep.json"), "w") as f:
-        json.dump(summary, f, indent=1, default=str)
+    summary["status"] = ("interrupted" if interrupted is not None else
+                         "complete" if summary["complete"] else "incomplete")
+    if interrupted is not None:
+        summary["signal"] = signal_name(interrupted.signum)
+    _write_nofollow(os.path.join(out, "sweep.json"), json_dumps(summary, indent=1) + "\n")
     return summary
+
+
+def _write_nofollow_bytes(path: str, data: bytes) -> None:
+    from .lifecycle import write_text_nofollow
+
+    write_text_nofollow(path, data)
 
 
 def _summary(spec, rows, complete, wall, workers, ran) -> dict:
@@ -944,6 +1219,18 @@ def _heatmap(a, rs, ax_x, ax_y, colors) -> None:
     a.set_yticks(range(len(yv)), [f"{v:g}" if isinstance(v, float) else str(v) for v in yv], fontsize=7)
 
 
+def _savefig(fig, path: str) -> None:
+    """Save a sweep figure beside and rename it (never through a symbolic link)."""
+    import matplotlib.pyplot as plt
+
+    b = io.BytesIO()
+    try:
+        fig.savefig(b, dpi=110, format="png")
+    finally:
+        plt.close(fig)
+    _write_nofollow_bytes(path, b.getvalue())
+
+
 def _figures(spec: SweepSpec, out: str, rows) -> list:
     import matplotlib
     matplotlib.use("Agg")
@@ -987,8 +1274,7 @@ def _figures(spec: SweepSpec, out: str, rows) -> list:
             axs[0][-1].legend(loc="best", fontsize=8)
         fig.suptitle(f"{spec.name}: stability map (decided by {spec.metric}; number: largest theta_b tail ratio)")
         fig.tight_layout()
-        fig.savefig(os.path.join(out, "stability_map.png"), dpi=110)
-        plt.close(fig)
+        _savefig(fig, os.path.join(out, "stability_map.png"))
         files.append("stability_map.png")
     if num_axes and rows:
         fig, axs = plt.subplots(1, len(num_axes), figsize=(4.5 * len(num_axes), 4), squeeze=False)
@@ -1009,8 +1295,7 @@ def _figures(spec: SweepSpec, out: str, rows) -> list:
                 a.legend(fontsize=8)
         fig.suptitle(f"{spec.name}: tail ratio against each axis")
         fig.tight_layout()
-        fig.savefig(os.path.join(out, "tail_ratio.png"), dpi=110)
-        plt.close(fig)
+        _savefig(fig, os.path.join(out, "tail_ratio.png"))
         files.append("tail_ratio.png")
     if rows:
         fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
@@ -1032,18 +1317,21 @@ def _figures(spec: SweepSpec, out: str, rows) -> list:
         a2.set_ylabel("theta_b tail variance ratio")
         fig.suptitle(f"{spec.name}: controllers side by side")
         fig.tight_layout()
-        fig.savefig(os.path.join(out, "designs.png"), dpi=110)
-        plt.close(fig)
+        _savefig(fig, os.path.join(out, "designs.png"))
         files.append("designs.png")
     return files
 
 
 # ========================================================================= CLI
 def sweep_cli(args) -> int:
-    """``python -m orchestrator sweep``: exit 0 when every sample ran, 3 when some failed, 130 if interrupted."""
+    """``python -m orchestrator sweep``: exit 0 when every sample ran, 3 when some failed or the folder is in use
+    (the holder named), 2 for bad input (options, sweep file, scheduler), 128 + N when stopped by signal N."""
     spec = load_sweep(args.sweep)
-    if args.workers is not None and args.workers < 1:
-        raise SweepError("--workers", [f"--workers must be an integer >= 1; got {args.workers}"])
+    if args.scheduler is None:
+        check_workers(args.workers)        # before anything is written
+    elif args.workers is not None:
+        raise SweepOptionError("--workers", "--workers sets the local cluster's size; it cannot be used with "
+                                            "--scheduler (the cluster has its own workers)")
     out = args.out or os.path.join("results", spec.name)
     print(f"sweep {spec.name}: {len(spec.samples)} samples ({len(spec.designs)} design(s), axes "
           f"{', '.join(a.name for a in spec.axes) or 'none'}; stability by {spec.metric}) -> {out}", file=sys.stderr)
@@ -1051,7 +1339,7 @@ def sweep_cli(args) -> int:
         s = run_sweep(spec, out, scheduler=args.scheduler, workers=args.workers, progress=not args.quiet)
     except SweepInterrupted as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 130
+        return 128 + exc.signum
     print(f"{spec.name}: {s['done']} samples, {s['failed']} failed, in {s['wall_time_s']:.1f} s "
           f"({s['samples_run_now']} run now on {s['workers'] or 0} workers)")
     print(f"  {s['headline']}")

@@ -18,9 +18,16 @@ Axis names: the physical plant parameters of :data:`fmus.parameters.PARAMETER_IN
 perturbed values while the controller stays designed for the nominal plant of
 the base scenario's ``[build]`` table; ``relative = true`` makes the values
 multiples of the nominal value), the simulation settings ``algorithm`` and
-``step_size``, and every design (build) setting that
-:func:`orchestrator.build.build_fmus` accepts (read from its signature, so new
-design keywords are accepted as soon as the builder has them).
+``step_size``, and exactly the design (build) settings of a scenario's
+``[build]`` table: ``order`` and :data:`orchestrator.build.DESIGN_DEFAULTS`,
+plus ``backend`` (one of :data:`orchestrator.build.BACKENDS`).
+
+One validation for a value wherever it comes from: every axis value (and every
+``[[designs]]`` setting) goes through the same checks as the scenario key it
+overrides (``simulation.step_size`` > 0, ``build.input_weight`` > 0, ...), and
+every sample's time grid through the run's own limit (:class:`orchestrator.lifecycle.TimeGrid`
+with at most :data:`MAX_SAMPLE_STEPS` steps), before any sample runs. A sweep
+of more than :data:`MAX_SAMPLES` samples is refused before its table is formed.
 
 Samples: the list axes and the ``[[designs]]`` entries form a full factorial;
 the distribution axes are drawn ``samples`` times (Monte Carlo or Latin
@@ -54,8 +61,10 @@ KEEP = ("none", "failures", "all")
 SAMPLING = ("grid", "monte-carlo", "latin-hypercube")
 DISTRIBUTIONS = ("uniform", "log-uniform", "normal")
 SIM_AXES = ("algorithm", "step_size")
-#: build_fmus arguments that are not design settings
-_NOT_DESIGN = {"params", "out", "force", "names"}
+#: The most samples a sweep may have (a larger table is refused at once, before it is formed).
+MAX_SAMPLES = 50_000
+#: The most macro steps one sample may take (the open-loop twin and the record are held in a worker's memory).
+MAX_SAMPLE_STEPS = 10 ** 6
 
 
 class SweepError(ScenarioError):
@@ -86,19 +95,15 @@ def _unknown_keys(p, where, table, allowed, what="key"):
 
 
 def design_keys() -> dict:
-    """Design (build) settings accepted by :func:`orchestrator.build.build_fmus`: name -> default.
+    """The design (build) settings a sweep may set: name -> default.
 
-    Read from its signature, so that a keyword added to the builder is a valid
-    sweep setting without a change here.
+    Exactly the settings of a scenario's ``[build]`` table that choose the
+    controller and the backend: ``order``, :data:`orchestrator.build.DESIGN_DEFAULTS`
+    and ``backend`` (no internal argument of the builder such as ``log``).
     """
-    from .build import build_fmus
+    from .build import BACKENDS, DESIGN_DEFAULTS
 
-    out = {}
-    for name, par in inspect.signature(build_fmus).parameters.items():
-        if name in _NOT_DESIGN or par.kind in (par.VAR_KEYWORD, par.VAR_POSITIONAL):
-            continue
-        out[name] = None if par.default is inspect.Parameter.empty else par.default
-    return out
+    return {"order": 4, **DESIGN_DEFAULTS, "backend": BACKENDS[0]}
 
 
 @dataclass
@@ -221,6 +226,10 @@ def _axis(p, name, raw, dkeys, design_defaults):
         if dist in ("uniform", "log-uniform"):
             ax.low = _number(p, f"{where}.low", raw.get("low"), f"{name} =")
             ax.high = _number(p, f"{where}.high", raw.get("high"), f"{name} =")
+            if name == "step_size" and ax.low is not None and not ax.low > 0:
+                p.add(f"{where}.low", f"step_size must be > 0 (as simulation.step_size); got low = {ax.low:g}",
+                      f"{name} =")
+                return None
             if ax.low is not None and ax.high is not None:
                 if not ax.low < ax.high:
                     p.add(where, f"needs low < high; got low = {ax.low:g}, high = {ax.high:g}", f"{name} =")
@@ -231,6 +240,10 @@ def _axis(p, name, raw, dkeys, design_defaults):
             if None in (ax.low, ax.high):
                 return None
         else:
+            if name == "step_size":
+                p.add(f"{where}.distribution", "step_size must be > 0: a normal distribution can draw values <= 0 "
+                      "(use uniform or log-uniform)", f"{name} =")
+                return None
             ax.mean = _number(p, f"{where}.mean", raw.get("mean"), f"{name} =")
             ax.std = _number(p, f"{where}.std", raw.get("std"), f"{name} =", positive=True, allow_zero=False)
             if None in (ax.mean, ax.std):
@@ -243,7 +256,11 @@ def _axis(p, name, raw, dkeys, design_defaults):
     ok = []
     for i, v in enumerate(values):
         w = f"{where}.values[{i + 1}]"
-        if kind == "plant" or name == "step_size":
+        if name == "step_size":   # the checks of simulation.step_size
+            x = _number(p, w, v, f"{name} =", positive=True, allow_zero=False)
+            if x is not None:
+                ok.append(x)
+        elif kind == "plant":
             x = _number(p, w, v, f"{name} =")
             if x is not None:
                 ok.append(x)
@@ -264,28 +281,22 @@ def _axis(p, name, raw, dkeys, design_defaults):
 
 
 def _check_design(p, where, settings, dkeys, n_states, needle):
-    """Type and range checks of design settings against the builder's defaults."""
+    """Design settings checked exactly as the scenario's ``[build]`` keys they override (and order < 4N)."""
+    from .system import _build_problems
+
     for k, v in settings.items():
+        w = f"{where}.{k}" if not where.endswith("]") or "values" not in where else where
         if k not in dkeys:
-            p.add(f"{where}.{k}", "unknown design setting; build_fmus accepts: " + ", ".join(dkeys), f"{k} =")
+            p.add(f"{where}.{k}", "unknown design setting; the design settings are: " + ", ".join(dkeys),
+                  needle or f"{k} =")
             continue
-        default = dkeys[k]
-        w = f"{where}.{k}"
-        if k == "order":
-            if isinstance(v, bool) or not isinstance(v, int) or not (1 <= v < n_states):
-                p.add(w, f"must be an integer with 1 <= order < {n_states} (4N); got {v!r}", needle or f"{k} =")
-        elif k == "passivity":
-            if v not in ("check", "enforce"):
-                p.add(w, f"must be 'check' or 'enforce'; got {v!r}", needle or f"{k} =")
-        elif isinstance(default, bool):
-            if not isinstance(v, bool):
-                p.add(w, f"must be true or false; got {v!r}", needle or f"{k} =")
-        elif isinstance(default, (int, float)):
-            x = _number(p, w, v, needle or f"{k} =")
-            if x is not None and k.endswith("_weight") and not x > 0:
-                p.add(w, f"must be > 0; got {x:g}", needle or f"{k} =")
-        elif isinstance(default, str) and not isinstance(v, str):
-            p.add(w, f"must be a string; got {v!r}", needle or f"{k} =")
+        q = _Problems({})
+        _build_problems(q, {k: v})
+        for item in q.items:
+            msg = item.split(": ", 1)[1] if ": " in item else item
+            p.add(w, msg + f" (as build.{k})", needle or f"{k} =")
+        if not q.items and k == "order" and not v < n_states:
+            p.add(w, f"must be an integer with 1 <= order < {n_states} (4N); got {v!r}", needle or f"{k} =")
 
 
 def _unit_roles(spec: SystemSpec):
@@ -298,8 +309,10 @@ def _unit_roles(spec: SystemSpec):
 
 def parse_sweep(path: str, text: str) -> SweepSpec:
     """Parse and validate a sweep file (and its base scenario); raises :class:`SweepError`."""
+    from .system import toml_loads
+
     try:
-        data = tomllib.loads(text)
+        data = toml_loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SweepError(path, [f"TOML syntax error: {exc}"]) from None
     p = _SweepProblems(text)
@@ -314,12 +327,11 @@ def parse_sweep(path: str, text: str) -> SweepSpec:
         p.add("scenario", "the base scenario is required: scenario = \"closed_loop_step.toml\"", "scenario")
     else:
         scen_path = os.path.join(os.path.dirname(os.path.abspath(path)), scen_rel)
+        from .system import read_toml_text
+
         try:
-            with open(scen_path, "rb") as f:
-                scen_text = f.read().decode("utf-8")
+            scen_text = read_toml_text(scen_path)
             scenario = parse_scenario(scen_path, scen_text)
-        except OSError as exc:
-            p.add("scenario", f"cannot read {scen_path}: {exc.strerror}", "scenario")
         except ScenarioError as exc:
             for item in exc.problems:
                 p.add("scenario", f"{scen_rel}: {item}", "scenario")
@@ -448,6 +460,14 @@ def parse_sweep(path: str, text: str) -> SweepSpec:
         raise SweepError(path, p.items or ["no valid base scenario"])
     if method != "grid" and not n_draws:
         spec.axes = [a for a in axes if not a.distribution]
+    count = len(designs) * (spec.n_draws if any(a.distribution for a in spec.axes) else 1)
+    for a in spec.axes:
+        if a.values is not None:
+            count *= len(a.values)
+    if count > MAX_SAMPLES:
+        p.add("axes", f"the sweep has {count} samples, more than the limit of {MAX_SAMPLES}: split it into several "
+              "sweeps or use fewer values or draws", "[axes]")
+        raise SweepError(path, p.items)
     spec.samples = _samples(spec, base_design, dkeys)
     _check_samples(p, spec)
     if p.items:
@@ -502,7 +522,7 @@ def _samples(spec: SweepSpec, base_design: dict, dkeys: dict) -> list:
 
 def _check_samples(p, spec: SweepSpec) -> None:
     """Range problems of the drawn/combined values (reported once per axis, with the worst value)."""
-    bad = {}
+    bad, grids = {}, {}
     for s in spec.samples:
         for problem in range_problems(s.plant):
             name = problem.split()[1]
@@ -510,6 +530,12 @@ def _check_samples(p, spec: SweepSpec) -> None:
         if not s.simulation["step_size"] <= s.simulation["stop_time"]:
             bad.setdefault("step_size", (s.index, f"step_size {s.simulation['step_size']:g} exceeds the stop time "
                                                   f"{s.simulation['stop_time']:g}"))
+        else:
+            grid = (s.simulation["stop_time"], s.simulation["step_size"])
+            if grid not in grids:
+                grids[grid] = _grid_problem(*grid)
+            if grids[grid]:
+                bad.setdefault("step_size", (s.index, grids[grid]))
     for name, (i, problem) in bad.items():
         count = sum(1 for s in spec.samples if any(q.split()[1] == name for q in range_problems(s.plant))) \
             if name != "step_size" else None
@@ -524,12 +550,20 @@ def _check_samples(p, spec: SweepSpec) -> None:
         seen[s.key] = s.index
 
 
+def _grid_problem(stop: float, h: float):
+    """The run's own time-grid check of a sample (TimeGrid, at most MAX_SAMPLE_STEPS steps), or None."""
+    from .lifecycle import GridError, TimeGrid
+
+    try:
+        TimeGrid(stop, h, MAX_SAMPLE_STEPS, limit_option=None)
+    except GridError as exc:
+        return f"{exc} (a sweep sample may take at most {MAX_SAMPLE_STEPS:.0e} steps)"
+    return None
+
+
 def load_sweep(path: str) -> SweepSpec:
     """Read and validate a sweep file (see :func:`parse_sweep`)."""
-    try:
-        with open(path, "rb") as f:
-            text = f.read().decode("utf-8")
-    except OSError as exc:
-        raise SweepError(path, [f"cannot read the file: {exc.strerror}"]) from None
-    return parse_sweep(path, text)
+    from .system import read_toml_text
+
+    return parse_sweep(path, read_toml_text(path, SweepError))
 

@@ -419,7 +419,7 @@ def parse_scenario(path: str, text: str) -> SystemSpec:
     every problem of the file is reported at once, each with its key and line.
     """
     try:
-        data = tomllib.loads(text)
+        data = toml_loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(path, [f"TOML syntax error: {exc}"]) from None
     p = _Problems(toml_key_lines(text))
@@ -760,11 +760,83 @@ def fingerprint_problems(spec: SystemSpec, infos: dict) -> list:
     return out
 
 
-def load_scenario(path: str) -> SystemSpec:
-    """Read and structurally validate a scenario file (see :func:`parse_scenario`)."""
+def read_toml_text(path: str, error=None) -> str:
+    """The text of a TOML file (UTF-8): a byte-order mark or invalid UTF-8 is one problem naming the line.
+
+    ``error``: the exception class to raise (``error(path, problems)``), default :class:`ScenarioError`.
+    """
+    error = error or ScenarioError
     try:
         with open(path, "rb") as f:
-            text = f.read().decode("utf-8")
+            data = f.read()
     except OSError as exc:
-        raise ScenarioError(path, [f"cannot read the file: {exc.strerror}"]) from None
-    return parse_scenario(path, text)
+        raise error(path, [f"cannot read the file: {exc.strerror}"]) from None
+    if data.startswith(b"\xef\xbb\xbf"):
+        raise error(path, ["line 1: the file starts with a UTF-8 byte-order mark (BOM), which TOML does not allow; "
+                           "save it as UTF-8 without BOM"])
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise error(path, [f"line {line}: not valid UTF-8 (byte 0x{data[exc.start]:02x} at offset {exc.start}); TOML "
+                           "files must be UTF-8 text"]) from None
+
+
+def toml_loads(text: str):
+    """``tomllib.loads`` that turns nesting too deep for the parser into a TOMLDecodeError (not a RecursionError)."""
+    try:
+        return tomllib.loads(text)
+    except RecursionError:
+        raise tomllib.TOMLDecodeError("arrays or tables nested too deeply (more than the parser's recursion "
+                                      "limit)") from None
+
+
+def _early_record_problems(path: str, text: str, fmu_dir: str | None) -> list:
+    """``simulation.record`` entries naming a variable their unit's FMU does not have, found from the FMU
+    files that are already there (``fmu_dir``, default build/fmus, or the unit's own path), so that a file
+    with other problems reports these in the same pass instead of after the FMUs were built."""
+    try:
+        data = toml_loads(text)
+    except tomllib.TOMLDecodeError:
+        return []
+    sim, units = data.get("simulation"), data.get("units")
+    if not isinstance(sim, dict) or not isinstance(units, dict) or not isinstance(sim.get("record"), list):
+        return []
+    p = _Problems(toml_key_lines(text))
+    names = {}
+    for entry in sim["record"]:
+        if not isinstance(entry, str) or "." not in entry:
+            continue
+        unit, var = entry.split(".", 1)
+        u = units.get(unit)
+        if not isinstance(u, dict) or not isinstance(u.get("fmu"), str) or not u["fmu"]:
+            continue
+        fmu = u["fmu"]
+        f = os.path.join(os.path.dirname(os.path.abspath(path)), fmu) if os.path.dirname(fmu) else \
+            os.path.join(fmu_dir or os.path.join("build", "fmus"), fmu)
+        if f not in names:
+            try:
+                from fmpy import read_model_description
+
+                names[f] = {v.name for v in read_model_description(f).modelVariables} if os.path.isfile(f) else None
+            except Exception:  # noqa: BLE001 - a broken FMU is reported when the run checks it
+                names[f] = None
+        if names[f] is not None and var not in names[f]:
+            p.add("simulation.record", f"unit '{unit}' has no variable '{var}' (in {f})", ("simulation", "record"))
+    return p.items
+
+
+def load_scenario(path: str, fmu_dir: str | None = None) -> SystemSpec:
+    """Read and structurally validate a scenario file (see :func:`parse_scenario`).
+
+    When the file has problems, ``simulation.record`` entries are also checked against the FMU files
+    already in ``fmu_dir`` (default build/fmus), so unknown record variables are reported in the same pass.
+    """
+    text = read_toml_text(path)
+    try:
+        return parse_scenario(path, text)
+    except ScenarioError as exc:
+        extra = _early_record_problems(path, text, fmu_dir)
+        if extra:
+            raise ScenarioError(path, exc.problems + extra) from None
+        raise

@@ -517,6 +517,8 @@ def native_fmu_from_pythonfmu(py_fmu: str, dest: str, cc: str | None = None) -> 
         res.mkdir()
         (res / "build_info.json").write_text(json.dumps(build_info, indent=1))
         tmp_dest = Path(str(dest) + ".part")
+        if tmp_dest.is_symlink():
+            tmp_dest.unlink()
         with zipfile.ZipFile(tmp_dest, "w", zipfile.ZIP_DEFLATED) as z:
             for p in sorted(stage.rglob("*")):
                 if p.is_file():
@@ -568,6 +570,8 @@ def build_native_fmus(pythonfmu_results: dict, out: str, force: bool = False, cc
             results[name] = (str(fmu_path), False)
             continue
         native_fmu_from_pythonfmu(py_path, str(fmu_path), cc)
-        sha_path.write_text(digest)
+        from orchestrator.lifecycle import write_text_nofollow
+
+        write_text_nofollow(str(sha_path), digest)   # beside and renamed: never through a symbolic link
         results[name] = (str(fmu_path), True)
     return results

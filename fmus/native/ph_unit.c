@@ -26,7 +26,16 @@
  * fmi2Error with a logged reason.  Errors are logged whether or not debug
  * logging is on, and a refused call leaves the state untouched.  The whole
  * model state is one plain block, so getting, setting and serialising the FMU
- * state is a copy of it, checked for size, layout, unit kind and build (GUID).
+ * state is a copy of it, checked for size, layout, unit kind and build (GUID),
+ * and field by field before it is accepted (a valid phase, finite values).
+ *
+ * A registry of the live instances (a pointer list under a spin lock) is
+ * consulted first by every function that takes an fmi2Component: a call on a
+ * freed or unknown instance returns fmi2Error without touching memory (there is
+ * no logger to report to), and fmi2FreeInstance of such a pointer does nothing,
+ * so a double free is harmless.  FMI 2.0 leaves these calls undefined; hosts
+ * that make them by mistake survive.  (A pointer freed and then handed out
+ * again by malloc for a new instance is that new instance.)
  *
  * C99, libc and libm only.  SPDX-License-Identifier: MIT
  */
@@ -124,16 +133,83 @@ typedef struct {
 static const char *const STATUS_CATEGORY[] = {"logStatusOK", "logStatusWarning", "logStatusDiscard",
                                               "logStatusError", "logStatusFatal", "logStatusPending"};
 
+/* ------------------------------------------------------- live instances */
+static phInstance **live_list = NULL;
+static size_t live_count = 0, live_capacity = 0;
+#if defined(__GNUC__) || defined(__clang__)
+static volatile int live_guard = 0;
+static void live_lock(void) {
+    while (__sync_lock_test_and_set(&live_guard, 1)) {
+    }
+}
+static void live_unlock(void) { __sync_lock_release(&live_guard); }
+#else
+static void live_lock(void) {}
+static void live_unlock(void) {}
+#endif
+
+/* 1 if c is an instance made by fmi2Instantiate and not freed (compares pointers only, never dereferences c) */
+static int live(const void *c) {
+    size_t i;
+    int found = 0;
+    if (c == NULL) return 0;
+    live_lock();
+    for (i = 0; i < live_count; i++) {
+        if (live_list[i] == c) {
+            found = 1;
+            break;
+        }
+    }
+    live_unlock();
+    return found;
+}
+
+static int live_add(phInstance *inst) {
+    int ok = 1;
+    live_lock();
+    if (live_count == live_capacity) {
+        const size_t cap = live_capacity ? 2 * live_capacity : 16;
+        phInstance **grown = (phInstance **)realloc(live_list, cap * sizeof *grown);
+        if (grown == NULL) {
+            ok = 0;
+        } else {
+            live_list = grown;
+            live_capacity = cap;
+        }
+    }
+    if (ok) live_list[live_count++] = inst;
+    live_unlock();
+    return ok;
+}
+
+/* remove c from the registry; 1 if it was there (the caller then frees it) */
+static int live_remove(const void *c) {
+    size_t i;
+    int found = 0;
+    live_lock();
+    for (i = 0; i < live_count; i++) {
+        if (live_list[i] == c) {
+            live_list[i] = live_list[--live_count];
+            found = 1;
+            break;
+        }
+    }
+    if (live_count == 0) {   /* nothing live: give the list back (no allocation outlives the instances) */
+        free(live_list);
+        live_list = NULL;
+        live_capacity = 0;
+    }
+    live_unlock();
+    return found;
+}
+
 /* ----------------------------------------------------------------- logging */
-static void logMessage(const phInstance *inst, fmi2Status status, const char *fmt, ...) {
+static void vlogMessage(const phInstance *inst, fmi2Status status, const char *fmt, va_list ap) {
     char msg[PH_MSG], esc[2 * PH_MSG];
-    va_list ap;
     size_t i, j;
     if (inst == NULL || inst->logger == NULL) return;
     if (status < fmi2Warning && !inst->logging) return;
-    va_start(ap, fmt);
     vsnprintf(msg, sizeof msg, fmt, ap);
-    va_end(ap);
     /* the message is passed as the format string: escape '%' so both formatting and plain loggers show it */
     for (i = 0, j = 0; msg[i] != '\0' && j + 2 < sizeof esc; i++) {
         esc[j++] = msg[i];
@@ -144,8 +220,25 @@ static void logMessage(const phInstance *inst, fmi2Status status, const char *fm
                  STATUS_CATEGORY[status <= fmi2Pending ? status : fmi2Error], esc);
 }
 
+/* log through a live instance (a freed or unknown one has no logger to report to) */
+static void logMessage(const phInstance *inst, fmi2Status status, const char *fmt, ...) {
+    va_list ap;
+    if (!live(inst)) return;
+    va_start(ap, fmt);
+    vlogMessage(inst, status, fmt, ap);
+    va_end(ap);
+}
+
+/* log through the instance being built in fmi2Instantiate (not registered yet) */
+static void logNew(const phInstance *inst, fmi2Status status, const char *fmt, ...) {
+    va_list ap;
+    va_start(ap, fmt);
+    vlogMessage(inst, status, fmt, ap);
+    va_end(ap);
+}
+
 static int allowed(phInstance *inst, const char *f, int mask) {
-    if (inst == NULL) return 0;
+    if (!live(inst)) return 0;
     if (inst->st->phase & mask) return 1;
     logMessage(inst, fmi2Error, "%s: Illegal call sequence (not allowed in the current state of the instance).", f);
     return 0;
@@ -727,22 +820,22 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     tmp.env = functions->componentEnvironment;
     tmp.name = (char *)(instanceName ? instanceName : "?");
     if (instanceName == NULL || instanceName[0] == '\0') {
-        logMessage(&tmp, fmi2Error, "fmi2Instantiate: instanceName must be a non-empty string.");
+        logNew(&tmp, fmi2Error, "fmi2Instantiate: instanceName must be a non-empty string.");
         return NULL;
     }
     if (fmuType != fmi2CoSimulation) {
-        logMessage(&tmp, fmi2Error, "fmi2Instantiate: %s supports co-simulation only (fmuType = fmi2CoSimulation).",
+        logNew(&tmp, fmi2Error, "fmi2Instantiate: %s supports co-simulation only (fmuType = fmi2CoSimulation).",
                    d->kind);
         return NULL;
     }
     if (fmuGUID == NULL || strcmp(fmuGUID, d->guid) != 0) {
-        logMessage(&tmp, fmi2Error, "fmi2Instantiate: expected GUID %s but was %s.", d->guid,
+        logNew(&tmp, fmi2Error, "fmi2Instantiate: expected GUID %s but was %s.", d->guid,
                    fmuGUID ? fmuGUID : "NULL");
         return NULL;
     }
     inst = (phInstance *)calloc(1, sizeof *inst);
     if (inst == NULL) {
-        logMessage(&tmp, fmi2Error, "fmi2Instantiate: out of memory.");
+        logNew(&tmp, fmi2Error, "fmi2Instantiate: out of memory.");
         return NULL;
     }
     *inst = tmp;
@@ -759,7 +852,15 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
         free(inst->st);
         free(inst->work);
         free(inst);
-        logMessage(&tmp, fmi2Error, "fmi2Instantiate: out of memory.");
+        logNew(&tmp, fmi2Error, "fmi2Instantiate: out of memory.");
+        return NULL;
+    }
+    if (!live_add(inst)) {
+        free(inst->name);
+        free(inst->st);
+        free(inst->work);
+        free(inst);
+        logNew(&tmp, fmi2Error, "fmi2Instantiate: out of memory.");
         return NULL;
     }
     strcpy(inst->name, instanceName);
@@ -781,7 +882,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
             int q;
             inst->m1band = (double *)calloc((size_t)d->n * (size_t)W, sizeof(double));
             if (inst->m1band == NULL) {
-                logMessage(&tmp, fmi2Error, "fmi2Instantiate: out of memory.");
+                logNew(&tmp, fmi2Error, "fmi2Instantiate: out of memory.");
                 fmi2FreeInstance(inst);
                 return NULL;
             }
@@ -803,7 +904,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
 void fmi2FreeInstance(fmi2Component c) {
     phInstance *inst = (phInstance *)c;
     int i;
-    if (inst == NULL) return;
+    if (!live_remove(inst)) return;   /* NULL, unknown or already freed: nothing to do */
     for (i = 0; i < PH_CACHE; i++) factor_release(&inst->cache[i]);
     free(inst->m1band);
     free(inst->work);
@@ -818,7 +919,7 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nC
     const phUnitData *d;
     size_t i;
     int j;
-    if (inst == NULL) return fmi2Error;
+    if (!live(inst)) return fmi2Error;
     d = inst->d;
     if (nCategories > 0 && categories == NULL) {
         logMessage(inst, fmi2Error, "fmi2SetDebugLogging: categories must not be NULL when nCategories = %lu.",
@@ -1100,6 +1201,35 @@ static int state_ok(phInstance *inst, const char *f, const phState *s) {
     return 1;
 }
 
+/* a state block from outside (fmi2SetFMUstate, fmi2DeSerializeFMUstate), checked field by field: its header
+ * (state_ok), terminated strings, exactly one phase, finite time, energies and values */
+static int state_valid(phInstance *inst, const char *f, const phState *s) {
+    int i;
+    if (memchr(s->guid, '\0', sizeof s->guid) == NULL || memchr(s->kind, '\0', sizeof s->kind) == NULL) {
+        logMessage(inst, fmi2Error, "%s: not an FMU state of this runtime (unterminated GUID or kind).", f);
+        return 0;
+    }
+    if (!state_ok(inst, f, s)) return 0;
+    if (s->phase != phInstantiated && s->phase != phInitializationMode && s->phase != phStepComplete
+        && s->phase != phTerminated) {
+        logMessage(inst, fmi2Error, "%s: the FMU state has an invalid phase (%d); state refused.", f, s->phase);
+        return 0;
+    }
+    if (!isfinite(s->time) || !isfinite(s->E_in) || !isfinite(s->E_diss) || !isfinite(s->H)) {
+        logMessage(inst, fmi2Error, "%s: the FMU state has a non-finite time or energy (time %g, H %g, E_in %g, "
+                   "E_diss %g); state refused.", f, s->time, s->H, s->E_in, s->E_diss);
+        return 0;
+    }
+    for (i = 0; i < s->nvalues; i++) {
+        if (!isfinite(s->values[i])) {
+            logMessage(inst, fmi2Error, "%s: value %d of the FMU state is not finite (%g); state refused.", f, i,
+                       s->values[i]);
+            return 0;
+        }
+    }
+    return 1;
+}
+
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     phInstance *inst = (phInstance *)c;
     phState *copy;
@@ -1123,14 +1253,14 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
     phInstance *inst = (phInstance *)c;
     ASSERT_STATE(SetFMUstate);
     CHECK_NOT_NULL(SetFMUstate, FMUstate);
-    if (!state_ok(inst, "fmi2SetFMUstate", (const phState *)FMUstate)) return fmi2Error;
+    if (!state_valid(inst, "fmi2SetFMUstate", (const phState *)FMUstate)) return fmi2Error;
     memcpy(inst->st, FMUstate, inst->state_size);
     return fmi2OK;
 }
 
 fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     phInstance *inst = (phInstance *)c;
-    if (inst == NULL) return fmi2Error;
+    if (!live(inst)) return fmi2Error;
     CHECK_NOT_NULL(FreeFMUstate, FMUstate);
     free(*FMUstate);
     *FMUstate = NULL;
@@ -1139,7 +1269,7 @@ fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
 
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
     phInstance *inst = (phInstance *)c;
-    if (inst == NULL) return fmi2Error;
+    if (!live(inst)) return fmi2Error;
     CHECK_NOT_NULL(SerializedFMUstateSize, FMUstate);
     CHECK_NOT_NULL(SerializedFMUstateSize, size);
     if (!state_ok(inst, "fmi2SerializedFMUstateSize", (const phState *)FMUstate)) return fmi2Error;
@@ -1149,7 +1279,7 @@ fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, si
 
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size) {
     phInstance *inst = (phInstance *)c;
-    if (inst == NULL) return fmi2Error;
+    if (!live(inst)) return fmi2Error;
     CHECK_NOT_NULL(SerializeFMUstate, FMUstate);
     CHECK_NOT_NULL(SerializeFMUstate, serializedState);
     if (!state_ok(inst, "fmi2SerializeFMUstate", (const phState *)FMUstate)) return fmi2Error;
@@ -1166,7 +1296,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
                                    fmi2FMUstate *FMUstate) {
     phInstance *inst = (phInstance *)c;
     phState *copy;
-    if (inst == NULL) return fmi2Error;
+    if (!live(inst)) return fmi2Error;
     CHECK_NOT_NULL(DeSerializeFMUstate, serializedState);
     CHECK_NOT_NULL(DeSerializeFMUstate, FMUstate);
     if (size != inst->state_size) {
@@ -1180,8 +1310,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
         return fmi2Error;
     }
     memcpy(copy, serializedState, size);
-    if (!state_ok(inst, "fmi2DeSerializeFMUstate", copy) || copy->nvalues != inst->st->nvalues
-        || !(copy->phase & ANY_PHASE) || !isfinite(copy->time)) {
+    if (!state_valid(inst, "fmi2DeSerializeFMUstate", copy)) {
         free(copy);
         return fmi2Error;
     }

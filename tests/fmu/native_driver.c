@@ -117,6 +117,32 @@ int main(int argc, char **argv) {
         buf[sizeof(unsigned int) * 2 + sizeof(unsigned long) + 3] ^= 0x5a;   /* corrupt the GUID */
         EXPECT(fmi2DeSerializeFMUstate(c, buf, size, &s2) == fmi2Error, "state of another build refused");
         buf[sizeof(unsigned int) * 2 + sizeof(unsigned long) + 3] ^= 0x5a;
+        {   /* tampered states: checked field by field (phase, finite time and values) before acceptance */
+            const size_t phase_at = 2 * sizeof(unsigned int) + sizeof(unsigned long) + 48 + 32;
+            const size_t time_at = phase_at + 2 * sizeof(int), values_at = time_at + 4 * sizeof(double);
+            const double bad = strtod("nan", NULL);
+            fmi2Byte *t2 = (fmi2Byte *)malloc(size);
+            int phase = 3;   /* two phase bits at once: not a phase */
+            memcpy(t2, buf, size);
+            memcpy(t2 + phase_at, &phase, sizeof phase);
+            EXPECT(fmi2DeSerializeFMUstate(c, t2, size, &s2) == fmi2Error, "state with an invalid phase refused");
+            phase = 0;
+            memcpy(t2 + phase_at, &phase, sizeof phase);
+            EXPECT(fmi2DeSerializeFMUstate(c, t2, size, &s2) == fmi2Error, "state without a phase refused");
+            memcpy(t2, buf, size);
+            memcpy(t2 + values_at, &bad, sizeof bad);
+            EXPECT(fmi2DeSerializeFMUstate(c, t2, size, &s2) == fmi2Error, "state with a NaN value refused");
+            memcpy(t2, buf, size);
+            memcpy(t2 + size - sizeof bad, &bad, sizeof bad);
+            EXPECT(fmi2DeSerializeFMUstate(c, t2, size, &s2) == fmi2Error, "state with a NaN last value refused");
+            memcpy(t2, buf, size);
+            memcpy(t2 + time_at + sizeof(double), &bad, sizeof bad);   /* E_in */
+            EXPECT(fmi2DeSerializeFMUstate(c, t2, size, &s2) == fmi2Error, "state with a NaN energy refused");
+            memcpy(t2, buf, size);
+            memcpy(t2 + values_at, &bad, sizeof bad);
+            EXPECT(fmi2SetFMUstate(c, (fmi2FMUstate)t2) == fmi2Error, "tampered state refused by SetFMUstate");
+            free(t2);
+        }
         EXPECT(fmi2DeSerializeFMUstate(c, buf, size, &s2) == fmi2OK, "deserialize");
         c2 = make("b");
         EXPECT(c2 != NULL, "second instance");
@@ -189,6 +215,20 @@ int main(int argc, char **argv) {
            "wrong GUID refused");
     EXPECT(fmi2Instantiate("x", fmi2ModelExchange, PH_UNIT_DATA.guid, "", &callbacks, fmi2False, fmi2False) == NULL,
            "model exchange refused");
+    /* freed and unknown instances: every call fmi2Error, a double free harmless (the registry of live instances) */
+    c = make("freed");
+    EXPECT(c != NULL, "instantiate before the free");
+    fmi2FreeInstance(c);
+    fmi2FreeInstance(c);   /* double free: nothing happens */
+    EXPECT(fmi2DoStep(c, 0.0, 0.01, fmi2True) == fmi2Error, "step on a freed instance refused");
+    EXPECT(fmi2GetReal(c, out, (size_t)nout, y) == fmi2Error, "get on a freed instance refused");
+    EXPECT(fmi2SetReal(c, in, (size_t)nin, u) == fmi2Error || nin == 0, "set on a freed instance refused");
+    EXPECT(fmi2GetFMUstate(c, &s) == fmi2Error, "state of a freed instance refused");
+    EXPECT(fmi2Terminate(c) == fmi2Error && fmi2Reset(c) == fmi2Error, "terminate/reset of a freed instance refused");
+    EXPECT(fmi2SetDebugLogging(c, fmi2True, 0, NULL) == fmi2Error, "logging of a freed instance refused");
+    EXPECT(fmi2CancelStep(c) == fmi2Error, "cancel on a freed instance refused");
+    EXPECT(fmi2DoStep((fmi2Component)&k, 0.0, 0.01, fmi2True) == fmi2Error, "unknown instance refused");
+    fmi2FreeInstance((fmi2Component)&k);   /* unknown pointer: nothing happens */
     if (failures) { fprintf(stderr, "%d failures\n", failures); return 1; }
     printf("ok %s: %d steps, %d inputs, %d outputs\n", PH_UNIT_DATA.kind, steps, nin, nout);
     return 0;

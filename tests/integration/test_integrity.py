@@ -130,7 +130,7 @@ def test_stale_complete_results_are_moved_aside(tmp_path, fmu_dir, scenario_path
     assert main(["run", scenario_path("open_loop_step"), "--out", str(out), "--fmu-dir", fmu_dir, "--quiet",
                  "--stop-time", "0.2"]) == 0
     assert energy(out)["status"] == "complete" and len(csv_rows(out / "results.csv")) == 21
-    assert sorted(os.listdir(out / "previous")) == ["energy.json", "results.csv", "theta_b.png"]
+    assert sorted(os.listdir(out / "previous")) == [".previous-run", "energy.json", "results.csv", "theta_b.png"]
     assert (out / "notes.txt").read_text() == "mine"    # files the run does not own are left alone
 
 

@@ -45,8 +45,10 @@ def _write(path, text):
 
 
 def _records(out):
-    with open(os.path.join(out, "records.jsonl")) as f:
-        return {r["key"]: r for r in map(json.loads, f)}
+    from orchestrator.lifecycle import restore_nonfinite
+
+    with open(os.path.join(out, "records.jsonl")) as f:   # standard JSON: non-finite numbers flagged, restored
+        return {r["key"]: r for r in (restore_nonfinite(json.loads(line)) for line in f)}
 
 
 def _same(a, b, rel=1e-12):
@@ -224,9 +226,9 @@ no_such_setting = 2.0
                    "axes.EI.low (line 9): a log-uniform distribution needs low > 0",
                    "axes.algorithm.values[2] (line 10): must be one of jacobi, gauss-seidel, implicit; got 'rk4'",
                    "axes.colour (line 11): unknown axis",
-                   "designs[1].passivity (line 14): must be 'check' or 'enforce'",
+                   "designs[1].passivity (line 14): must be one of check, enforce; got 'maybe' (as build.passivity)",
                    "designs[1].order (line 15): must be an integer with 1 <= order < 40",
-                   "designs[1].no_such_setting (line 16): unknown design setting; build_fmus accepts: order",
+                   "designs[1].no_such_setting (line 16): unknown design setting; the design settings are: order",
                    "axes.m_o (line 8): sample 2: parameter m_o (object mass) must be > 0"):
         assert needle in text, (needle, text)
     assert main(["sweep", path]) == 2

@@ -12,7 +12,7 @@ from orchestrator.master import resolve_fmus, run_system
 from orchestrator.observers import WatchdogSettings
 from orchestrator.scenario_run import compare_results, monolithic_for_scenario, read_results
 from orchestrator.ssp import VERIFIED_FIXED_STEPS, export_ssp, fixed_step_for, to_clamped
-from orchestrator.step_control import StepControlSettings
+from orchestrator.step_control import StepControlSettings, read_step_history
 from orchestrator.system import ScenarioError, load_scenario, parse_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -119,15 +119,18 @@ def test_energy_step_control_rejects_and_rolls_back(tmp_path, fmu_dir, closed):
                      progress=False, step_control=StepControlSettings("energy", max_step=0.05, first_step=0.05))
     sc = res.energy["step_control"]
     assert sc["rejected"] >= 1 and res.stats["rollbacks"] >= sc["rejected"]
-    t_rej, h_rej = sc["rejections"]["time"][0], sc["rejections"]["h"][0]
-    t_acc = np.concatenate([[0.0], sc["history"]["time"][:-1]])      # start times of the accepted steps
+    assert sc["history"] == "step_history.csv"                        # the history is a file, not lists
+    hist, rejections = read_step_history(str(out / "step_history.csv"))
+    assert len(hist["time"]) == sc["accepted"] and len(rejections["time"]) == sc["rejected"]
+    t_rej, h_rej = rejections["time"][0], rejections["h"][0]
+    t_acc = np.concatenate([[0.0], hist["time"][:-1]])               # start times of the accepted steps
     retry = int(np.flatnonzero(np.isclose(t_acc, t_rej))[0])
-    assert sc["history"]["h"][retry] < h_rej                         # retried from the same time, smaller
+    assert hist["h"][retry] < h_rej                                   # retried from the same time, smaller
     # the rejected attempt left no trace: the energy books close on the accepted steps
     e = res.energy
     assert abs(e["total_residual"] - e["bond_residual_sum"] - e["constraint_work"]) <= 1e-12 * e["energy_scale"]
     data = read_results(str(out / "results.csv"))
-    assert np.allclose(data["time"][1:], sc["history"]["time"])
+    assert np.allclose(data["time"][1:], hist["time"])
 
 
 def test_energy_step_control_cli_records_the_actual_grid(tmp_path, fmu_dir, scenario_path):
@@ -142,8 +145,9 @@ def test_energy_step_control_cli_records_the_actual_grid(tmp_path, fmu_dir, scen
     energy = json.loads((out / "energy.json").read_text())
     sc = energy["step_control"]
     assert sc["accepted"] == energy["steps"] and sc["mode"] == "energy"
-    h = np.array(sc["history"]["h"])
-    t = np.array(sc["history"]["time"])
+    hist, _ = read_step_history(str(out / "step_history.csv"))
+    h, t = hist["h"], hist["time"]
+    assert sc["smallest_step"] == h.min() and sc["largest_step"] == h.max()
     assert sc["min_step"] <= h.min() and h.max() <= sc["max_step"] and h.min() < h.max()
     assert t[-1] == pytest.approx(2.0, abs=1e-12) and np.allclose(np.cumsum(h), t)
     data = read_results(str(out / "results.csv"))

@@ -169,7 +169,7 @@ def test_lock_refuses_a_second_holder_and_names_the_first(tmp_path):
     a = RunOutput(str(out))
     a.open({})
     b = RunOutput(str(out))
-    with pytest.raises(OutputBusy, match=f"--out {out}: the folder is in use by another run \\(pid {os.getpid()} "):
+    with pytest.raises(OutputBusy, match=f"--out {out}: the folder is in use by another run or sweep \\(pid {os.getpid()} "):
         b.open({})
     assert json.loads((out / "energy.json").read_text())["pid"] == os.getpid()
     a.release()
