@@ -156,11 +156,24 @@ def export_ssp(spec: SystemSpec, paths: dict, out_file: str, step_size: float | 
         SubElement(SubElement(ann, "osp:Algorithm"), "osp:FixedStepAlgorithm", {"baseStepSize": repr(float(step_size))})
     if problems:
         raise ScenarioError(spec.path, problems)
+    from .lifecycle import open_nofollow
+
     os.makedirs(os.path.dirname(os.path.abspath(out_file)), exist_ok=True)
-    with zipfile.ZipFile(out_file, "w", zipfile.ZIP_DEFLATED) as z:
-        z.writestr("SystemStructure.ssd", b'<?xml version="1.0" encoding="UTF-8"?>\n' + tostring(root))
-        for name, path in paths.items():
-            z.write(path, f"resources/{os.path.basename(path)}")
+    tmp = f"{out_file}.tmp"
+    if os.path.islink(tmp):
+        os.unlink(tmp)
+    try:   # written beside, then renamed: never through a symbolic link, never a half-written archive
+        with os.fdopen(open_nofollow(tmp), "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
+            z.writestr("SystemStructure.ssd", b'<?xml version="1.0" encoding="UTF-8"?>\n' + tostring(root))
+            for name, path in paths.items():
+                z.write(path, f"resources/{os.path.basename(path)}")
+    except OSError as exc:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise OSError(exc.errno, exc.strerror, out_file) from None
+    os.replace(tmp, out_file)
     return out_file
 
 
@@ -258,7 +271,15 @@ def export_ssp_cli(args) -> int:
           f"0 .. {spec.stop_time:g} s)", file=sys.stdout)
     key = verification_key(spec, paths, h)
     if getattr(args, "verify", False):
-        result = verify_fixed_step(spec, paths, h)
+        from .lifecycle import deferred_signals
+        from .master import RunInterrupted
+
+        with deferred_signals():
+            try:
+                result = verify_fixed_step(spec, paths, h)
+            except RunInterrupted as exc:   # SIGINT/SIGTERM/SIGHUP: not a verdict on the step
+                print(f"verification interrupted: {exc}", file=sys.stderr)
+                return 128 + int(exc.signum)
         if result is None:
             return 1
         if key is None:
@@ -300,18 +321,25 @@ def verify_fixed_step(spec, paths, h, out_dir=None):
     Prints the energy created by the coupling and the watchdog's verdict. Returns the figures
     (``energy_created``, ``energy_scale``, ``watchdog``) when trustworthy, else None.
     """
+    import shutil
     import tempfile
 
-    from .master import RunFailed, run_system
+    from .master import RunFailed, RunInterrupted, run_system
     from .observers import WatchdogSettings
 
+    own = out_dir is None
     out_dir = out_dir or tempfile.mkdtemp(prefix="ssp_verify_")
     try:
         r = run_system(spec, out_dir, algorithm="jacobi", step_size=h, progress=False, paths=paths,
                        watchdog=WatchdogSettings("stop"))
+    except RunInterrupted:     # a signal: the caller exits 128 + N, no verdict
+        raise
     except RunFailed as exc:
         print(f"verification FAILED: fixed-step coupling at h = {h:g} s is not trustworthy: {exc}", file=sys.stderr)
         return None
+    finally:
+        if own:
+            shutil.rmtree(out_dir, ignore_errors=True)
     w = r.energy["watchdog"]
     print(f"  verification: fixed step {h:g} s over 0 .. {spec.stop_time:g} s: energy created by the coupling "
           f"{r.energy['bond_residual_sum']:.3e} J (energy scale {r.energy['energy_scale']:.3e} J), watchdog {w['status']}")

@@ -564,6 +564,8 @@ def native_fmu_from_pythonfmu(py_fmu: str, dest: str, cc: str | None = None) -> 
         res.mkdir()
         (res / "build_info.json").write_text(json.dumps(build_info, indent=1))
         tmp_dest = Path(str(dest) + ".part")
+        if tmp_dest.is_symlink():
+            tmp_dest.unlink()
         with zipfile.ZipFile(tmp_dest, "w", zipfile.ZIP_DEFLATED) as z:
             for p in sorted(stage.rglob("*")):
                 if p.is_file():
@@ -656,6 +658,7 @@ def build_native_fmus(pythonfmu_results: dict, out: str, force: bool = False, cc
         name -> (path, rebuilt: bool)
     """
     from orchestrator.build import BUILD_HASH_SUFFIX, CHECKSUM_SUFFIX, file_sha256, reuse_problem
+    from orchestrator.lifecycle import write_text_nofollow
 
     cc = cc or os.environ.get("CC", "cc")
     out_dir = Path(out)
@@ -669,7 +672,8 @@ def build_native_fmus(pythonfmu_results: dict, out: str, force: bool = False, cc
             continue
         Path(str(fmu_path) + BUILD_HASH_SUFFIX).unlink(missing_ok=True)   # the commit marker: written last
         native_fmu_from_pythonfmu(py_path, str(fmu_path), cc)
-        Path(str(fmu_path) + CHECKSUM_SUFFIX).write_text(f"{file_sha256(fmu_path)}  {fmu_path.name}\n")
-        Path(str(fmu_path) + BUILD_HASH_SUFFIX).write_text(digest + "\n")
+        # sidecars written beside and renamed: never through a symbolic link planted in the FMU folder
+        write_text_nofollow(str(fmu_path) + CHECKSUM_SUFFIX, f"{file_sha256(fmu_path)}  {fmu_path.name}\n")
+        write_text_nofollow(str(fmu_path) + BUILD_HASH_SUFFIX, digest + "\n")
         results[name] = (str(fmu_path), True)
     return results
