@@ -29,6 +29,7 @@ import math
 
 import numpy as np
 
+from .channels import ChannelLine, channel_bonds, wave_betas
 from .system import SystemSpec
 
 __all__ = ["AlgorithmError", "Coupling", "CouplingAlgorithm", "Jacobi", "GaussSeidel", "Implicit", "make_algorithm"]
@@ -62,7 +63,7 @@ class Coupling:
     watch : sequence of Port
     """
 
-    def __init__(self, spec: SystemSpec, units: dict, watch=(), rows: int = 2):
+    def __init__(self, spec: SystemSpec, units: dict, watch=(), rows: int = 2, step_size: float | None = None):
         self.spec = spec
         self.units = units
         names = list(units)
@@ -115,6 +116,12 @@ class Coupling:
         P = np.zeros((nu, ny))
         Rc = np.zeros((nu, ny))
         for b in spec.bonds:
+            if b.delay > 0.0:   # a channel (orchestrator.channels): the other side's value comes from the line
+                if b.kind == "wave":   # u~ = sqrt(2/beta) a* - y/beta at each end: the own output's share here
+                    beta_a, beta_b = wave_betas(b)
+                    P[self.uidx[b.a_in], self.oidx[b.a_out]] = -1.0 / beta_a
+                    P[self.uidx[b.b_in], self.oidx[b.b_out]] = -1.0 / beta_b
+                continue
             P[self.uidx[b.a_in], self.oidx[b.b_out]] = b.sign
             P[self.uidx[b.b_in], self.oidx[b.a_out]] = -b.sign
         self.bond_mask = np.zeros(nu, dtype=bool)
@@ -166,6 +173,8 @@ class Coupling:
         self._res_mats = (self.bond_mask.astype(float), 0.5 * self.Ry, 0.5 * self.Ry + self.Rc)
         self._Rpair = np.hstack([np.zeros((nu, nu)), self._res_mats[1], np.diag(self._res_mats[0]), self._res_mats[2]])
         self._pairs = [None] + [self.X[r - 1:r + 1].reshape(-1) for r in range(1, self.rows)]
+        #: the delay lines of delayed and wave bonds (None without them), see orchestrator.channels
+        self.channels = ChannelLine(self, step_size or spec.step_size) if channel_bonds(spec) else None
 
     # ---------------------------------------------------------------- values
     def sources_on_unknowns(self, t: float) -> np.ndarray:
@@ -205,13 +214,18 @@ class Coupling:
         vectors (the rows [U0, Y0, U, Y1] are one contiguous vector)."""
         r = self.row_of(U, Y1)
         if r and Y0 is self.Yv[r - 1]:
-            return self._Rpair @ self._pairs[r] - self._sources(t)[2]
-        ru, a0, a1 = self._res_mats
-        return ru * U + a0 @ Y0 + a1 @ Y1 - self.rhs(t)
+            res = self._Rpair @ self._pairs[r] - self._sources(t)[2]
+        else:
+            ru, a0, a1 = self._res_mats
+            res = ru * U + a0 @ Y0 + a1 @ Y1 - self.rhs(t)
+        if self.channels is not None:
+            res -= self.channels.D
+        return res
 
     def explicit_inputs(self, U, Y, t) -> np.ndarray:
         """Bond inputs from outputs Y (Jacobi prediction); constraint inputs kept from U."""
-        return np.where(self.bond_mask, self.P @ Y + self.sources_on_unknowns(t), U)
+        S = self.sources_on_unknowns(t) if self.channels is None else self.sources_on_unknowns(t) + self.channels.D
+        return np.where(self.bond_mask, self.P @ Y + S, U)
 
     def explicit_inputs_into(self, U, Y, t, out) -> None:
         """:meth:`explicit_inputs` written into ``out``: one product with W when U, Y are one step vector."""
@@ -221,6 +235,8 @@ class Coupling:
             return
         np.matmul(self.W, self.X[r], out=out)
         out += self._sources(t)[1]
+        if self.channels is not None:
+            out += self.channels.D
 
     def row_of(self, U, Y):
         """The row r when U, Y are the views of step vector X[r], else None."""
@@ -288,10 +304,14 @@ class CouplingAlgorithm:
         self._sens = {}
         self._sens_inv = {}
         self.stats = {"probes": 0, "corrections": 0, "jacobian_refreshes": 0, "rollbacks": 0}
+        if coupling.channels is not None:   # direct channels send what this algorithm's bonds would use
+            coupling.channels.configure(midpoint=self.name == "implicit")
 
     def initialize(self, t0: float) -> None:
         c = self.c
         self.Y = c.read_all(c.Yv[0])
+        if c.channels is not None:
+            c.channels.initialize(self.Y, c.sources_on_unknowns(t0))
         c.explicit_inputs_into(c.Uv[0], c.Yv[0], t0, c.Uv[1])
         c.Uv[0][:] = c.Uv[1]
         self.U, self._row = c.Uv[0], 0
@@ -317,6 +337,11 @@ class CouplingAlgorithm:
             Ut[:], Yt[:] = U, Y1
             U, Y1 = Ut, Yt
             r = self.c.row_of(U, Y1)
+        ch = self.c.channels
+        if ch is not None:   # the values this step sent into the delay lines, then what the next step receives
+            ch.record(U, Y0, Y1, self.c.sources_on_unknowns(t), self.c._pairs[r] if r and Y0 is self.c.Yv[r - 1]
+                      else None)
+            ch.prepare()
         self.U, self.Y, self._row = U, Y1, r
         self.c.Z = Y1
         return U, Y0, Y1

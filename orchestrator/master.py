@@ -304,6 +304,9 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
     if step_control.mode != "fixed" and algorithm not in ("jacobi", "gauss-seidel"):
         raise ValueError(f"--step-control energy works with --algorithm jacobi or gauss-seidel; got {algorithm!r} "
                          "(the implicit coupling creates no energy to control)")
+    channel_problems = _channel_problems(spec, grid.h, step_control)
+    if channel_problems:
+        raise ScenarioError(spec.path, channel_problems)
     own = output is None
     output = output or RunOutput(out)
     output.check()
@@ -326,6 +329,25 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
                 output.release()
 
 
+def _channel_problems(spec: SystemSpec, h: float, step_control) -> list:
+    """Delayed bonds against the run's step: a delay must be a whole number of steps, and fixed steps."""
+    from .system import delay_problem
+
+    out = []
+    for i, b in enumerate(spec.bonds, start=1):
+        if b.delay <= 0.0:
+            continue
+        where = f"bonds[{i}] ({b.name})"
+        msg = delay_problem(where, b.delay, h)
+        if msg is not None:
+            out.append(msg)
+        if step_control.mode != "fixed":
+            out.append(f"{where}.delay = {b.delay:g} s needs fixed steps: --step-control {step_control.mode} "
+                       "changes the step, and a delay line holds a whole number of steps (use delay = 0, where a "
+                       "wave bond is the direct bond, or --step-control fixed)")
+    return out
+
+
 def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, output, watchdog,
              step_control) -> RunResult:
     """Instantiate, step and finish one run in an opened output folder (see :func:`run_system`)."""
@@ -341,7 +363,8 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
             units[name] = FmuUnit(paths[name], name)
         for name, u in spec.units.items():
             units[name].initialize(0.0, u.parameters)
-        coupling = Coupling(spec, units, watch=record + EnergyMonitor.watched(units), rows=STEP_BLOCK + 1)
+        coupling = Coupling(spec, units, watch=record + EnergyMonitor.watched(units), rows=STEP_BLOCK + 1,
+                            step_size=grid.h)
         alg = make_algorithm(algorithm, coupling)
         alg.initialize(0.0)
         recorder = Recorder(os.path.join(out, "results.csv"), coupling, record, every=record_every)

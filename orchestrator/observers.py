@@ -14,8 +14,16 @@ Energy monitor, per step of size h with held inputs and averaged outputs
 * external supply :math:`E_{ext} = \sum h\, \bar y_{conj}\, r` over the sources;
 * constraint work :math:`h\,\sigma \sum u_c \bar y_c` (sigma: the port's power sign);
 * per unit H, E_in, E_diss (from the units' own outputs), and the total balance
-  :math:`\sum (H - H_0) + \sum E_{diss} - E_{ext}`, which equals the sum of the
-  bond residuals and the constraint work.
+  :math:`\sum (H - H_0) + (E_{line} - E_{line,0}) + \sum E_{diss} - E_{ext}`, which equals the sum of the
+  bond residuals and the constraint work;
+* channels (:mod:`orchestrator.channels`): a wave bond's line stores the waves in
+  flight, :math:`E_{line}`; its residual is the port energy plus the change of
+  :math:`E_{line}` (zero when the end conditions are met, as with the implicit
+  algorithm). A delayed direct bond stores nothing the books can name: what it
+  holds and creates is all in its residual;
+* a unit's own external supply ``E_ext`` (an output of the unit, e.g. the
+  actuator-gain error of the beam, :math:`\sum h (g_i - 1)\tau_i \bar y_i`) counts
+  as supplied from outside, like the sources.
 """
 from __future__ import annotations
 
@@ -32,7 +40,7 @@ __all__ = ["Recorder", "EnergyMonitor", "StepBuffer", "EnergyWatchdog", "Watchdo
 
 ENERGY_VARS = ("H", "E_in", "E_diss")
 #: Columns of the energy history (energy_history.csv): one row per macro step.
-HISTORY_COLUMNS = ("time", "H", "E_ext", "E_diss", "bond_residual", "total_residual")
+HISTORY_COLUMNS = ("time", "H", "E_ext", "E_diss", "bond_residual", "total_residual", "E_line")
 
 #: Watchdog policies: stop the run, warn once, or no check.
 WATCHDOG_POLICIES = ("stop", "warn", "off")
@@ -313,26 +321,38 @@ class EnergyMonitor:
             if i is not None:
                 self.Mu[i, j] = 1.0
         self.H0 = coupling.Z[self.eidx[:, 0]].copy()
+        # units with an own external supply (output E_ext): booked with the sources
+        self.xidx = np.array([coupling.widx[Port(n, "E_ext")] for n in names if "E_ext" in units[n].vr], dtype=int)
+        self.X0 = coupling.Z[self.xidx].copy()
+        from .channels import LineBooks
+
+        self.line = LineBooks(coupling.channels, nb) if coupling.channels is not None else None
+        self.E_line0 = self.line.E0 if self.line is not None else 0.0
         # the energy history goes to ``history`` (a CsvWriter with HISTORY_COLUMNS: memory O(block)) or,
         # without one, into the lists of self.history
         self._sink = history
         self.history = None if history is not None else {k: [] for k in HISTORY_COLUMNS}
         self._total_last = 0.0
         self._total_absmax = 0.0
-        self._emit(np.zeros(1), np.array([float(self.H0.sum())]), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1))
-        self.energy_scale = max(1e-300, float(np.abs(self.H0).sum()))
+        self._emit(np.zeros(1), np.array([float(self.H0.sum())]), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1),
+                   np.array([self.E_line0]))
+        self.energy_scale = max(1e-300, float(np.abs(self.H0).sum()) + abs(self.E_line0))
         self._supply_max = 0.0
         self.steps = 0
         self._last = coupling.Z[self.eidx].copy()
         self.watchdog = EnergyWatchdog(watchdog or WatchdogSettings("off"), self.bond_names)
         self._eflat = self.eidx.ravel()
+        self.E_ext_units = 0.0
+        self._ext_units = [n for n in names if "E_ext" in units[n].vr]
+        self._last_ext = self.X0.copy()
 
     @staticmethod
     def watched(units: dict):
         """The variables the monitor needs watched: H, E_in, E_diss of every unit that has them."""
         from .system import Port
 
-        return [Port(n, v) for n, u in units.items() if all(x in u.vr for x in ENERGY_VARS) for v in ENERGY_VARS]
+        return [Port(n, v) for n, u in units.items() if all(x in u.vr for x in ENERGY_VARS)
+                for v in ENERGY_VARS + (("E_ext",) if "E_ext" in u.vr else ())]
 
     def block(self, k, t1, h, U, Y0, Y1, last: bool = False):
         """Many steps at once (rows; see :class:`StepBuffer`): booked, written and checked by the watchdog."""
@@ -351,6 +371,11 @@ class EnergyMonitor:
         V = np.column_stack([src.values(t0) for src in c.sources]) if c.sources else np.zeros((len(t1), 0))
         S = V @ self.Mu.T
         dE, _ = bond_energy(c, U, Y0, Y1, h, S)
+        if self.line is not None:   # the waves in flight: a wave bond's residual is ports + line
+            dline, E_line = self.line.block(U, Y0, Y1, S, h)
+            dE = dE + dline
+        else:
+            E_line = np.full(n, self.E_line0)
         cum_each = self.bond_residual + np.cumsum(dE, axis=0)
         cum_bond = cum_each.sum(axis=1)
         self.bond_residual += dE.sum(axis=0)
@@ -360,31 +385,38 @@ class EnergyMonitor:
         ext = h * (Ybar[:, c.source_conj] * V).sum(axis=1) if c.sources else np.zeros(len(t1))
         E_ext = self.E_ext + np.cumsum(ext)
         self.E_ext = float(E_ext[-1])
+        if self.xidx.size:   # the units' own supply (cumulated by the units themselves)
+            own = (Y1[:, self.xidx] - self.X0).sum(axis=1)
+            self.E_ext_units = float(own[-1])
+            E_ext = E_ext + own
         for ins, outs, vals, sign in self.cons:
             self.constraint_work += float(sign * (h * (U[:, ins] * Ybar[:, outs]).sum(axis=1)).sum())
             self.max_constraint_violation = max(self.max_constraint_violation, float(np.abs(Y1[:, outs] - vals).max()))
         Hs = E[:, :, 0].sum(axis=1)
         Ed = E[:, :, 2].sum(axis=1)
-        total = (Hs - float(self.H0.sum())) + Ed - E_ext
+        total = (Hs - float(self.H0.sum())) + (E_line - self.E_line0) + Ed - E_ext
         self.energy_scale = max(self.energy_scale, float(np.abs(Hs).max()), float(np.abs(E_ext).max()),
-                                float(np.abs(Ed).max()))
+                                float(np.abs(Ed).max()), float(np.abs(E_line).max()))
         self._last = E[-1].copy()
-        self._emit(t1, Hs, E_ext, Ed, cum_bond, total)   # before the watchdog: a failing write must not book twice
+        if self.xidx.size:
+            self._last_ext = Y1[-1, self.xidx].copy()
+        self._emit(t1, Hs, E_ext, Ed, cum_bond, total, E_line)   # before the watchdog: a failing write must not book twice
         # the watchdog's scale: the energy the system can physically hold or dissipate, its initial energy
         # plus what the sources supplied (H and E_diss also grow with energy the coupling creates)
-        wscale = float(np.abs(self.H0).sum()) + np.maximum.accumulate(np.maximum(np.abs(E_ext), self._supply_max))
+        wscale = float(np.abs(self.H0).sum()) + abs(self.E_line0) + np.maximum.accumulate(
+            np.maximum(np.abs(E_ext), self._supply_max))
         self._supply_max = float(np.abs(E_ext).max(initial=self._supply_max))
         self.watchdog.check(t1, np.column_stack([cum_each, cum_bond]), wscale)  # may raise WatchdogStop
 
-    def _emit(self, t1, Hs, E_ext, Ed, cum_bond, total):
+    def _emit(self, t1, Hs, E_ext, Ed, cum_bond, total, E_line):
         """Hand a block of the energy history (HISTORY_COLUMNS) to the sink; keep the running residual figures."""
         if len(total):
             self._total_last = float(total[-1])
             self._total_absmax = max(self._total_absmax, float(np.abs(total).max()))
         if self._sink is not None:
-            self._sink.append_block(np.column_stack([t1, Hs, E_ext, Ed, cum_bond, total]))
+            self._sink.append_block(np.column_stack([t1, Hs, E_ext, Ed, cum_bond, total, E_line]))
         else:
-            for k, v in zip(HISTORY_COLUMNS, (t1, Hs, E_ext, Ed, cum_bond, total)):
+            for k, v in zip(HISTORY_COLUMNS, (t1, Hs, E_ext, Ed, cum_bond, total, E_line)):
                 self.history[k] += np.asarray(v).tolist()
 
     def next_block(self):
@@ -399,9 +431,20 @@ class EnergyMonitor:
     def report(self) -> dict:
         """The run's energy figures (the steps handed over so far: flush the :class:`StepBuffer` first)."""
         units = {}
+        own = dict(zip([n for n in self.energy_units if n in self._ext_units], self._last_ext))
         for n, row, H0 in zip(self.energy_units, self._last, self.H0):
             units[n] = {"H": float(row[0]), "H0": float(H0), "E_in": float(row[1]), "E_diss": float(row[2]),
-                        "balance_residual": float(row[0] - H0 - (row[1] - row[2]))}
+                        "balance_residual": float(row[0] - H0 - (row[1] + float(own.get(n, 0.0)) - row[2]))}
+            if n in own:
+                units[n]["E_ext"] = float(own[n])
+        channels = {}
+        if self.line is not None:
+            ln = self.line.line
+            for name, d in ln.describe().items():
+                i = self.bond_names.index(name)
+                channels[name] = dict(d, stored_energy=float(self.line.per_bond[i]),
+                                      stored_energy_0=float(ln.stored0()[ln.index.index(i)]),
+                                      energy_created=float(self.bond_residual[i]))
         return {
             "bonds": {n: float(v) for n, v in zip(self.bond_names, self.bond_residual)},
             "bonds_abs": {n: float(v) for n, v in zip(self.bond_names, self.bond_abs)},
@@ -411,7 +454,11 @@ class EnergyMonitor:
             "bond_residual_sum": float(self.bond_residual.sum()),
             "constraint_work": float(self.constraint_work),
             "max_constraint_violation": float(self.max_constraint_violation),
-            "external_supply": float(self.E_ext),
+            "external_supply": float(self.E_ext + self.E_ext_units),
+            "units_external_supply": float(self.E_ext_units),
+            "line_energy": float(self.line.E if self.line is not None else 0.0),
+            "line_energy_0": float(self.E_line0),
+            "channels": channels,
             "energy_scale": float(self.energy_scale),
             "units": units,
             "steps": self.steps,

@@ -7,7 +7,8 @@ A scenario file has the sections (see ``scenarios/*.toml`` and the README)::
     [build]        elements, order, theta_weight, energy_weight, state_weight, input_weight, passivity,
                    reduction, seed, allow_failed_checks, backend, [build.parameters]
     [units.NAME]   fmu = "Beam.fmu", [units.NAME.parameters]
-    [[bonds]]      name, a = ["unit.input", "unit.output"], b = [...], sign = +1 or -1
+    [[bonds]]      name, a = ["unit.input", "unit.output"], b = [...], sign = +1 or -1,
+                   delay = T (s, a multiple of the step), kind = "direct" | "wave", impedance = b (wave)
     [[sources]]    input = "unit.var", conjugate = "unit.output", kind = "step" | "constant" | "sine", value, start, ...
     [[constraints]] name, outputs = [...], inputs = [...], values = [...], power_sign
 
@@ -19,7 +20,11 @@ of unit b; "power into a unit through a port" is input x output. With sign s,
 so the bond itself neither creates nor destroys energy (s = +1: the beam tip
 takes the object's velocity and the object takes minus the beam's force;
 s = -1: the torque is reference minus controller output and the controller
-measures the beam's collocated output). A **constraint** holds outputs of one
+measures the beam's collocated output). A bond with ``delay = T`` hands each
+side the other's output from T earlier; ``kind = "wave"`` sends wave
+variables of impedance ``impedance`` through the delay instead, so that the
+channel stays passive for any delay (:mod:`orchestrator.channels`,
+docs/coupling.md). A **constraint** holds outputs of one
 unit at given values by choosing inputs of that unit (the clamp: F_a, T_a such
 that v_a = w_a = 0). Every input must be driven by exactly one bond or
 constraint, or by sources only.
@@ -35,10 +40,12 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 
-__all__ = ["ScenarioError", "UnitSpec", "Port", "Bond", "Source", "Constraint", "SystemSpec", "load_scenario",
+__all__ = ["ScenarioError", "UnitSpec", "Port", "Bond", "BOND_KINDS", "delay_steps", "Source", "Constraint", "SystemSpec", "load_scenario",
            "parse_scenario", "validate_against_fmus", "toml_key_lines", "ALGORITHMS"]
 
 ALGORITHMS = ("jacobi", "gauss-seidel", "implicit")
+#: What a bond carries: the outputs themselves, or wave variables (orchestrator.channels).
+BOND_KINDS = ("direct", "wave")
 SOURCE_KINDS = ("constant", "step", "sine")
 
 
@@ -76,6 +83,30 @@ class Bond:
     b_in: Port
     b_out: Port
     sign: float = 1.0
+    #: transport delay in seconds (a multiple of the step size), 0: none
+    delay: float = 0.0
+    #: "direct" or "wave" (BOND_KINDS)
+    kind: str = "direct"
+    #: wave impedance b > 0 (kind "wave"): in units of a's output per unit of a's input
+    impedance: float | None = None
+
+
+def delay_steps(delay: float, step: float):
+    """The whole number of steps ``delay / step`` (None if the delay is not a multiple of the step)."""
+    if delay == 0.0:
+        return 0
+    n = round(delay / step)
+    if n >= 1 and abs(n * step - delay) <= 1e-9 * max(delay, step):
+        return int(n)
+    return None
+
+
+def delay_problem(where: str, delay: float, step: float):
+    """The message for a delay that is not a multiple of the step (None if it is)."""
+    if delay_steps(delay, step) is not None:
+        return None
+    return (f"{where}.delay must be a multiple of the step size {step:g} s (0, {step:g}, {2 * step:g}, "
+            f"{3 * step:g}, ... s); got {delay:g} s")
 
 
 @dataclass
@@ -412,6 +443,27 @@ def _build_problems(p, build):
                     p.add(where, msg, key)
 
 
+def _bond_channel(p, where, b, key, step):
+    """``delay``, ``kind`` and ``impedance`` of a [[bonds]] entry (None where invalid; every problem reported)."""
+    delay = _number(p, f"{where}.delay", b.get("delay", 0.0), key + ("delay",), positive=True)
+    if delay is not None and step is not None:
+        msg = delay_problem(where, delay, step)
+        if msg is not None:
+            p.add(where + ".delay", msg.split(".delay ", 1)[1], key + ("delay",))
+            delay = None
+    kind = _string(p, f"{where}.kind", b.get("kind", "direct"), key + ("kind",), BOND_KINDS)
+    impedance = None
+    if "impedance" in b:
+        impedance = _number(p, f"{where}.impedance", b["impedance"], key + ("impedance",), positive=True,
+                            allow_zero=False)
+        if kind == "direct":
+            p.add(f"{where}.impedance", "only a wave bond (kind = \"wave\") has an impedance", key + ("impedance",))
+    elif kind == "wave":
+        p.add(f"{where}.impedance", "a wave bond needs impedance = b > 0 (units of a's output per unit of a's "
+                                    "input; docs/coupling.md#wave-bonds says how to choose it)", key)
+    return delay, kind, impedance
+
+
 def parse_scenario(path: str, text: str) -> SystemSpec:
     """Parse and structurally validate scenario text (no FMU needed); raises ScenarioError.
 
@@ -474,7 +526,7 @@ def parse_scenario(path: str, text: str) -> SystemSpec:
         if not isinstance(b, dict):
             p.add(where, "must be a table", key)
             continue
-        _unknown_keys(p, where, b, ("name", "a", "b", "sign"), key=key)
+        _unknown_keys(p, where, b, ("name", "a", "b", "sign", "delay", "kind", "impedance"), key=key)
         if "name" in b:
             _string(p, f"{where}.name", b["name"], key + ("name",))
         ports = []
@@ -486,8 +538,9 @@ def parse_scenario(path: str, text: str) -> SystemSpec:
                 continue
             ports += [_port(p, f"{where}.{side}[{j}]", pair[j], units, key + (side,)) for j in range(2)]
         sign = _sign(p, f"{where}.sign", b.get("sign", 1), key + ("sign",))
-        if None not in ports and sign is not None:
-            bonds.append(Bond(str(b.get("name", f"bond{i + 1}")), *ports, float(sign)))
+        delay, kind, impedance = _bond_channel(p, where, b, key, step)
+        if None not in ports and None not in (sign, delay, kind) and (kind == "direct" or impedance is not None):
+            bonds.append(Bond(str(b.get("name", f"bond{i + 1}")), *ports, float(sign), delay, kind, impedance))
     sources = []
     for i, s in enumerate(_list(p, "sources", data.get("sources"), ("sources",))):
         key = ("sources", i)
