@@ -340,6 +340,10 @@ class StepResult:
         Dissipated energy :math:`h\, e_m^T R e_m`.
     E_constraint : float
         Work of the multipliers :math:`h\, (G^T e_m)^T \lambda` (zero for consistent x0).
+    E_ext : float
+        With input gains g (:meth:`MidpointStepper.step`), the energy the gain error supplies,
+        :math:`h\, y_m^T ((g - 1) \circ u)`, so that
+        :math:`H_1 - H_0 = E_{in} + E_{ext} - E_{diss}` (zero without gains).
     """
 
     x: np.ndarray
@@ -348,6 +352,7 @@ class StepResult:
     E_in: float
     E_diss: float
     E_constraint: float
+    E_ext: float = 0.0
 
 
 class MidpointStepper:
@@ -438,14 +443,21 @@ class MidpointStepper:
         self._cache[h] = fac
         return fac
 
-    def step(self, x0, u, h: float) -> StepResult:
-        """Advance ``x0`` by one implicit-midpoint step of size ``h`` with input ``u`` held.
+    def step(self, x0, u, h: float, gain=None) -> StepResult:
+        r"""Advance ``x0`` by one implicit-midpoint step of size ``h`` with input ``u`` held.
 
         Parameters
         ----------
         x0 : (n,) ndarray
         u : (m,) ndarray
+            The input at the ports (what the port power :math:`y^T u` is booked with).
         h : float, > 0
+        gain : (m,) ndarray, optional
+            Input gains: the system is driven by :math:`B (g \circ u)` (an actuator that applies
+            g times the commanded input while the collocated sensor is unchanged). The port
+            supply stays :math:`E_{in} = h\, y_m^T u`; the difference
+            :math:`E_{ext} = h\, y_m^T ((g - 1) \circ u)` is booked separately (the unit is not
+            passive from its ports when g differs from 1).
 
         Returns
         -------
@@ -457,8 +469,9 @@ class MidpointStepper:
         n, k = s.nstates, s.nconstraints
         x0 = np.asarray(x0, dtype=float)
         u = np.asarray(u, dtype=float)
+        ua = u if gain is None else np.asarray(gain, dtype=float) * u     # the input applied to the dynamics
         solve = self._factor(float(h))
-        rhs = x0 + (0.5 * h) * np.asarray(self._A @ x0).ravel() + h * np.asarray(self._B @ u).ravel()
+        rhs = x0 + (0.5 * h) * np.asarray(self._A @ x0).ravel() + h * np.asarray(self._B @ ua).ravel()
         if k:
             rhs = np.concatenate([rhs, np.zeros(k)])
         sol = solve(rhs)
@@ -470,7 +483,8 @@ class MidpointStepper:
         E_in = h * float(y_mid @ u)
         E_diss = 0.0 if self._R_zero else h * float(em @ (self._R @ em))
         E_c = h * float((self._G.T @ em) @ lam) if k else 0.0
-        return StepResult(x1, y_mid, lam, E_in, E_diss, E_c)
+        E_ext = 0.0 if gain is None else h * float(y_mid @ (ua - u))
+        return StepResult(x1, y_mid, lam, E_in, E_diss, E_c, E_ext)
 
 
 def _refined(solve, M, refine: int):

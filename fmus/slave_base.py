@@ -119,6 +119,7 @@ class PortHamiltonianSlave(Fmi2Slave):
         self.E_in = 0.0
         self.E_diss = 0.0
         self._x = None
+        self._gain = None       # input gains (input_gains), None: all 1
         self._system = None
         self._stepper = None
         self._init_error = None
@@ -200,6 +201,10 @@ class PortHamiltonianSlave(Fmi2Slave):
         """Set the output attributes from state x (and the last step's result)."""
         raise NotImplementedError
 
+    def input_gains(self, system):
+        """Gains on the inputs (one per input of ``system``, see :meth:`fmus.ph.MidpointStepper.step`), or None."""
+        return None
+
     def parameter_problems(self) -> list:
         """Problems with the current parameter values (non-finite ones are found here already)."""
         out = []
@@ -267,9 +272,12 @@ class PortHamiltonianSlave(Fmi2Slave):
         self._system = system
         self._stepper = MidpointStepper(system)
         self._x = x0
+        self._gain = self.input_gains(system)
         self.H = self._stepper.energy(x0)
         self.E_in = 0.0
         self.E_diss = 0.0
+        if hasattr(self, "E_ext"):
+            self.E_ext = 0.0
         self.read_outputs(x0)
 
     def do_step(self, current_time, step_size):
@@ -308,13 +316,15 @@ class PortHamiltonianSlave(Fmi2Slave):
         self._x = res.x
         self.E_in = E_in
         self.E_diss = E_diss
+        if self._gain is not None:
+            self.E_ext += res.E_ext
         self.H = H
         self.time = current_time + step_size
         self.read_outputs(res.x, res)
         return True
 
     def _advance(self, u, h):
-        res = self._stepper.step(self._x, u, h)
+        res = self._stepper.step(self._x, u, h, self._gain)
         return res, self._stepper.energy(res.x), self.E_in + res.E_in, self.E_diss + res.E_diss
 
     def _overflow_message(self, u, H, E_in, E_diss):
@@ -434,7 +444,7 @@ class PortHamiltonianSlave(Fmi2Slave):
         state["__fmi_state"] = self._fmi_state
         state["__time"] = self.time
         state["__x"] = None if self._x is None else [float(v) for v in self._x]
-        state["__energy"] = [self.H, self.E_in, self.E_diss]
+        state["__energy"] = [self.H, self.E_in, self.E_diss] + ([self.E_ext] if hasattr(self, "E_ext") else [])
         state["__extra"] = self.extra_state()
         return state
 
@@ -485,7 +495,9 @@ class PortHamiltonianSlave(Fmi2Slave):
                 return self._refuse(f"fmi2SetFMUstate refused: the state has {len(x)} entries, this unit has "
                                     f"{self._system.nstates} states")
         self._x = None if x is None else np.array(x, dtype=float)
-        self.H, self.E_in, self.E_diss = (float(v) for v in energy)
+        self.H, self.E_in, self.E_diss = (float(v) for v in energy[:3])
+        if len(energy) > 3:
+            self.E_ext = float(energy[3])
         self.restore_extra_state(extra)
         self._set_state(fmi_state if fmi_state in (INSTANTIATED, INITIALIZATION, STEP_MODE, TERMINATED)
                         else STEP_MODE)

@@ -35,5 +35,7 @@ class BeamClamped(BeamBase):
             lam = step_result.lam
         else:
             u = np.array([getattr(self, n) for n in self._inputs], dtype=float)
+            if self._gain is not None:   # the input the dynamics see
+                u = self._gain * u
             lam = self._system.multipliers(x, u) if np.all(np.isfinite(u)) else np.zeros(2)
         self.F_a, self.T_a = float(lam[0]), float(lam[1])

@@ -28,6 +28,13 @@ keeps the beam free of direct feedthrough. The share on the clamped node z_0
 is absorbed by the clamp. The collocated output ``y_i = B_i^T e`` is the
 integral of w against the same weights.
 
+Actuator gains: the torque actually applied on interval i is :math:`g_i \tau_i`
+(a bonded patch whose gain drifts) while the collocated sensor :math:`y_i` is
+unchanged, so the beam is driven by :math:`B_\tau\, \mathrm{diag}(g)\, \tau`; the port
+power stays :math:`\tau_i y_i` and the difference :math:`(g_i - 1)\tau_i y_i` is a
+supply from outside the ports (:func:`input_gain_vector`,
+:meth:`fmus.ph.MidpointStepper.step`).
+
 Only numpy/scipy; no FMI.
 """
 from __future__ import annotations
@@ -45,6 +52,7 @@ __all__ = [
     "BOUNDARY_OUTPUTS",
     "BeamModel",
     "beam_model",
+    "input_gain_vector",
     "torque_input_matrix",
 ]
 
@@ -200,3 +208,15 @@ def beam_model(params: PlantParameters, sparse=None) -> BeamModel:
     states = tuple(f"x{j}_{i}" for j in range(1, 5) for i in range(1, N + 1))
     system = PHSystem(J, R, Q, sp.csr_matrix(B), input_names=names, state_names=states, sparse=sparse)
     return BeamModel(p, system)
+
+
+def input_gain_vector(input_names, gains) -> np.ndarray | None:
+    """Gain of every input of a beam system: ``gains[i - 1]`` on ``tau_i``, 1 on the boundary inputs.
+
+    Returns None when every gain is 1 (the nominal, passive actuators).
+    """
+    g = np.ones(len(input_names))
+    for j, name in enumerate(input_names):
+        if name.startswith("tau_"):
+            g[j] = float(gains[int(name[4:]) - 1])
+    return None if np.all(g == 1.0) else g

@@ -64,11 +64,13 @@ SLAVE_MODULES = {
     "Controller": "fmus.controller.controller_slave",
 }
 ENERGY_OUTPUTS = ("H", "E_in", "E_diss")
+#: the unit's own supply (input gains): output nlin + 3 of the runtime
+OWN_SUPPLY = "E_ext"
 GENERATOR = "timoshenko-ph native backend (fmus/native, C99 runtime ph_unit.c)"
 
 # roles and types, as in ph_unit.h
 PH_REAL, PH_INTEGER, PH_BOOLEAN, PH_STRING = 1, 2, 3, 4
-PH_INPUT, PH_OUTPUT, PH_IC, PH_CONST = 1, 2, 3, 4
+PH_INPUT, PH_OUTPUT, PH_IC, PH_CONST, PH_GAIN = 1, 2, 3, 4, 5
 _TYPES = {"Real": PH_REAL, "Integer": PH_INTEGER, "Boolean": PH_BOOLEAN, "String": PH_STRING}
 
 
@@ -169,7 +171,7 @@ def unit_data_from_slave(kind: str, slave) -> UnitData:
         D = Q @ R @ Q
         Yo = B.T @ Q
     # linear outputs: probe read_outputs with unit states and unit multipliers
-    lin = [o for o in slave._outputs if o not in ENERGY_OUTPUTS]
+    lin = [o for o in slave._outputs if o not in ENERGY_OUTPUTS + (OWN_SUPPLY,)]
 
     def probe(x, lam):
         for o in lin:
@@ -188,7 +190,8 @@ def unit_data_from_slave(kind: str, slave) -> UnitData:
         raise NativeBuildError(f"{kind}: the outputs are not a linear function of the state and multipliers")
     Cout = np.hstack([Cx[:, :n] @ T, Cx[:, n:]])
     # initial state: probe initial_state with unit initial-condition parameters
-    ics = [p for p in slave._parameters if not _is_const_parameter(p)]
+    gains = dict(getattr(slave, "gain_inputs", {}))     # input-gain parameter -> the input it scales
+    ics = [p for p in slave._parameters if not _is_const_parameter(p) and p not in gains]
     start = {p: getattr(slave, p) for p in ics}
 
     def x0_of(values):
@@ -226,7 +229,11 @@ def unit_data_from_slave(kind: str, slave) -> UnitData:
                  P=_coo(P[np.ix_(pm, pm)]), D=_coo(D[np.ix_(pm, pm)]), Yo=_coo(Yo[:, pm]), S0=_coo(S0[pm]),
                  Ls=_coo(Ls[:, pm]), Lu=_coo(Lu),
                  Cout=_coo(np.hstack([Cout[:, :n][:, pm], Cout[:, n:]])),
-                 inputs=list(slave._inputs), linear_outputs=lin, ics=ics, ic_start=[float(start[p]) for p in ics])
+                 inputs=list(slave._inputs), linear_outputs=lin, ics=ics, ic_start=[float(start[p]) for p in ics],
+                 gains=list(gains), gain_input=[list(slave._inputs).index(gains[g]) for g in gains],
+                 gain_start=[float(getattr(slave, g)) for g in gains], own_supply=OWN_SUPPLY in slave._outputs)
+    if gains and not d.own_supply:
+        raise NativeBuildError(f"{kind}: input gains {', '.join(gains)} need the output {OWN_SUPPLY}")
     return d
 
 
@@ -249,6 +256,8 @@ def _variable_tables(d: UnitData, variables) -> dict:
     creal, cint, cstr = [], [], []
     out_index = {o: i for i, o in enumerate(d.linear_outputs)}
     out_index.update({o: d.nlin + i for i, o in enumerate(ENERGY_OUTPUTS)})
+    if d.own_supply:
+        out_index[OWN_SUPPLY] = d.nlin + 3
     seen_in, seen_out = set(), set()
     for v in variables:
         t = _TYPES.get(v.type)
@@ -272,6 +281,8 @@ def _variable_tables(d: UnitData, variables) -> dict:
             seen_out.add(v.name)
         elif v.causality == "parameter" and v.name in d.ics:
             vrole[v.vr], vidx[v.vr] = PH_IC, d.ics.index(v.name)
+        elif v.causality == "parameter" and v.name in d.gains:
+            vrole[v.vr], vidx[v.vr] = PH_GAIN, d.gain_input[d.gains.index(v.name)]
         elif v.causality in ("parameter", "local", "calculatedParameter") and v.start is not None:
             vrole[v.vr] = PH_CONST
             if t == PH_REAL:
@@ -349,6 +360,8 @@ def write_unit_data_c(d: UnitData, tables: dict, guid: str, categories) -> str:
     parts.append(_c_array("int", "const_int", tables["const_int"], str))
     parts.append(_c_array("char *const", "const_str", tables["const_str"], _c_str))
     parts.append(_c_array("char *const", "categories", categories, _c_str))
+    parts.append(_c_array("int", "gain_input", d.gain_input, str))
+    parts.append(_c_array("double", "gain_start", d.gain_start, _c_double))
 
     def ptr(name, values):
         return name if len(values) else "NULL"
@@ -361,7 +374,9 @@ def write_unit_data_c(d: UnitData, tables: dict, guid: str, categories) -> str:
     parts.append(f"    {tables['nvr']}, vr_type, vr_role, vr_index, vr_name,")
     parts.append(f"    {ptr('ic_start', d.ic_start)}, {ptr('const_real', tables['const_real'])}, "
                  f"{ptr('const_int', tables['const_int'])}, {ptr('const_str', tables['const_str'])},")
-    parts.append(f"    {len(categories)}, {ptr('categories', categories)}")
+    parts.append(f"    {len(categories)}, {ptr('categories', categories)},")
+    parts.append(f"    {len(d.gains)}, {ptr('gain_input', d.gain_input)}, {ptr('gain_start', d.gain_start)}, "
+                 f"{int(d.own_supply)} /* ngain, gain_input, gain_start, own_supply */")
     parts.append("};")
     return "\n".join(p for p in parts if p is not None) + "\n"
 
@@ -421,8 +436,9 @@ Any communication step size &gt; 0 is accepted; it must start at the unit's curr
 <h2>Parameters</h2>
 <p>The plant parameters (and the actuator intervals and N) are constants of this build: they are listed with the
 values the unit was built for, and setting another value returns fmi2Error (rebuild with
-<code>python -m orchestrator build --backend native</code>). The initial-condition parameters are tunable before
-fmi2ExitInitializationMode.</p>
+<code>python -m orchestrator build --backend native</code>). The initial-condition parameters and the input gains
+(g_i: the applied input is g_i times the commanded one, the port power stays input x output and the difference is
+the output E_ext) can be set before fmi2ExitInitializationMode.</p>
 <h2>Errors</h2>
 <p>A non-finite input or parameter, a step size &lt;= 0, a step that does not start at the current time, a call out of
 sequence and a step that would overflow return fmi2Error with the reason through the logger callback (whether or not

@@ -67,7 +67,7 @@ typedef enum {
 #define MASK_fmi2GetStatus phStepComplete
 
 #define PH_STATE_MAGIC 0x50485531u /* "PHU1" */
-#define PH_STATE_LAYOUT 1u
+#define PH_STATE_LAYOUT 2u
 #define PH_CACHE 8
 #define PH_TIME_TOL 1e-9          /* relative tolerance of "the step starts at the current time" */
 #define PH_MSG 512
@@ -82,8 +82,8 @@ typedef struct {
     int phase;
     int nvalues;
     double time;
-    double E_in, E_diss, H;
-    double values[];               /* s[n], lam[k], u[m], p[nic], v[nlin + 3] */
+    double E_in, E_diss, H, E_ext;
+    double values[];               /* s[n], lam[k], u[m], p[nic], g[m], v[nlin + 4] */
 } phState;
 
 typedef struct {
@@ -119,7 +119,8 @@ typedef struct {
 #define LAM_OF(st, d) ((st)->values + (d)->n)
 #define U_OF(st, d) ((st)->values + (d)->n + (d)->k)
 #define P_OF(st, d) ((st)->values + (d)->n + (d)->k + (d)->m)
-#define V_OF(st, d) ((st)->values + (d)->n + (d)->k + (d)->m + (d)->nic)
+#define G_OF(st, d) ((st)->values + (d)->n + (d)->k + (d)->m + (d)->nic)
+#define V_OF(st, d) ((st)->values + (d)->n + (d)->k + 2 * (d)->m + (d)->nic)
 
 static const char *const STATUS_CATEGORY[] = {"logStatusOK", "logStatusWarning", "logStatusDiscard",
                                               "logStatusError", "logStatusFatal", "logStatusPending"};
@@ -688,7 +689,7 @@ static int all_finite(const double *x, int n) {
     return 1;
 }
 
-/* v = [Cout [s; lam]; H; E_in; E_diss] */
+/* v = [Cout [s; lam]; H; E_in; E_diss; E_ext] */
 static void fill_outputs(const phUnitData *d, phState *st) {
     double *v = V_OF(st, d);
     memset(v, 0, sizeof(double) * (size_t)d->nlin);
@@ -696,6 +697,22 @@ static void fill_outputs(const phUnitData *d, phState *st) {
     v[d->nlin] = st->H;
     v[d->nlin + 1] = st->E_in;
     v[d->nlin + 2] = st->E_diss;
+    v[d->nlin + 3] = st->E_ext;
+}
+
+/* the port supply h y_mid^T u, and the gains' own supply h y_mid^T ((g - 1) .* u) added to *ext */
+static double port_energy(const phUnitData *d, const phState *st, const double *ym, const double *u, double h,
+                          double *ext) {
+    double pw = 0.0;
+    int i;
+    for (i = 0; i < d->m; i++) pw += ym[i] * u[i];
+    if (d->ngain) {
+        const double *g = G_OF(st, d);
+        double pe = 0.0;
+        for (i = 0; i < d->m; i++) pe += ym[i] * ((g[i] - 1.0) * u[i]);
+        *ext += h * pe;
+    }
+    return h * pw;
 }
 
 /* ------------------------------------------------------------- life cycle */
@@ -704,8 +721,14 @@ static void reset_state(phInstance *inst) {
     phState *st = inst->st;
     memset(st->values, 0, sizeof(double) * (size_t)st->nvalues);
     if (d->nic) memcpy(P_OF(st, d), d->ic_start, sizeof(double) * (size_t)d->nic);
+    {
+        int i;
+        double *g = G_OF(st, d);
+        for (i = 0; i < d->m; i++) g[i] = 1.0;
+        for (i = 0; i < d->ngain; i++) g[d->gain_input[i]] = d->gain_start[i];
+    }
     st->time = 0.0;
-    st->E_in = st->E_diss = st->H = 0.0;
+    st->E_in = st->E_diss = st->H = st->E_ext = 0.0;
     st->phase = phInstantiated;
 }
 
@@ -748,8 +771,8 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     *inst = tmp;
     inst->d = d;
     inst->logging = loggingOn != fmi2False;
-    inst->nv = d->nlin + 3;
-    nvalues = (size_t)d->n + (size_t)d->k + (size_t)d->m + (size_t)d->nic + (size_t)inst->nv;
+    inst->nv = d->nlin + 4;
+    nvalues = (size_t)d->n + (size_t)d->k + 2 * (size_t)d->m + (size_t)d->nic + (size_t)inst->nv;
     inst->state_size = sizeof(phState) + nvalues * sizeof(double);
     inst->name = (char *)malloc(strlen(instanceName) + 1);
     inst->st = (phState *)calloc(1, inst->state_size);
@@ -886,10 +909,16 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
         double *lam = LAM_OF(st, d);
         memset(lam, 0, sizeof(double) * (size_t)d->k);
         coo_apply(&d->Ls, S_OF(st, d), lam, 1.0);
-        coo_apply(&d->Lu, U_OF(st, d), lam, 1.0);
+        if (d->ngain) {   /* the applied input g .* u */
+            const double *g = G_OF(st, d), *u = U_OF(st, d);
+            int q;
+            for (q = 0; q < d->Lu.nnz; q++) lam[d->Lu.row[q]] += d->Lu.val[q] * (g[d->Lu.col[q]] * u[d->Lu.col[q]]);
+        } else {
+            coo_apply(&d->Lu, U_OF(st, d), lam, 1.0);
+        }
     }
     st->H = 0.5 * coo_quad(&d->P, S_OF(st, d));
-    st->E_in = st->E_diss = 0.0;
+    st->E_in = st->E_diss = st->E_ext = 0.0;
     fill_outputs(d, st);
     st->phase = phStepComplete;
     return fmi2OK;
@@ -942,6 +971,7 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         case PH_INPUT: value[i] = U_OF(inst->st, d)[idx]; break;
         case PH_OUTPUT: value[i] = V_OF(inst->st, d)[idx]; break;
         case PH_IC: value[i] = P_OF(inst->st, d)[idx]; break;
+        case PH_GAIN: value[i] = G_OF(inst->st, d)[idx]; break;
         default: value[i] = d->const_real[idx]; break;
         }
     }
@@ -1025,6 +1055,7 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         const int idx = d->vr_index[vr[i]];
         if (d->vr_role[vr[i]] == PH_INPUT) U_OF(inst->st, d)[idx] = value[i];
         else if (d->vr_role[vr[i]] == PH_IC) P_OF(inst->st, d)[idx] = value[i];
+        else if (d->vr_role[vr[i]] == PH_GAIN) G_OF(inst->st, d)[idx] = value[i];
     }
     return fmi2OK;
 }
@@ -1258,9 +1289,14 @@ static fmi2Status band_step(phInstance *inst, const phFactor *f, double t, doubl
     double *sm = inst->work, *bk = sm + n, *rh = bk + n, *r = rh + n, *ym = r + n;   /* ym: m <= n entries */
     double *hl = inst->work + 7 * (size_t)n, *dhl = hl + k, *c2 = dhl + k, *tmp = c2 + k;
     double *bu = inst->work + 7 * (size_t)n + 5 * (size_t)k;
-    double H, E_in, E_diss;
+    double H, E_in, E_diss, E_ext = st->E_ext;
     int i, q;
-    for (q = 0; q < d->B.nnz; q++) bu[d->B.row[q]] += d->B.val[q] * u[d->B.col[q]];
+    if (d->ngain) {
+        const double *g = G_OF(st, d);
+        for (q = 0; q < d->B.nnz; q++) bu[d->B.row[q]] += d->B.val[q] * (g[d->B.col[q]] * u[d->B.col[q]]);
+    } else {
+        for (q = 0; q < d->B.nnz; q++) bu[d->B.row[q]] += d->B.val[q] * u[d->B.col[q]];
+    }
     if (k) {
         memset(c2, 0, sizeof(double) * (size_t)k);
         coo_apply(&d->Gc, s0, c2, 0.5);
@@ -1297,14 +1333,10 @@ static fmi2Status band_step(phInstance *inst, const phFactor *f, double t, doubl
     }
     memset(ym, 0, sizeof(double) * (size_t)d->m);
     coo_apply(&d->Yo, sm, ym, 1.0);
-    {
-        double pw = 0.0;
-        for (i = 0; i < d->m; i++) pw += ym[i] * u[i];
-        E_in = st->E_in + h * pw;
-    }
+    E_in = st->E_in + port_energy(d, st, ym, u, h, &E_ext);
     E_diss = d->D.nnz ? st->E_diss + h * coo_quad(&d->D, sm) : st->E_diss;
     for (i = 0; i < k; i++) hl[i] = 2.0 * hl[i] / h;
-    if (!isfinite(H) || !all_finite(hl, k) || !isfinite(E_in) || !isfinite(E_diss)) {
+    if (!isfinite(H) || !all_finite(hl, k) || !isfinite(E_in) || !isfinite(E_diss) || !isfinite(E_ext)) {
         memcpy(s0, bk, sizeof(double) * (size_t)n);
         logMessage(inst, fmi2Error, "fmi2DoStep: the step from t = %.16g with h = %.16g overflows (the state or its "
                    "energy would not be finite); step refused, state unchanged.", t, h);
@@ -1314,6 +1346,7 @@ static fmi2Status band_step(phInstance *inst, const phFactor *f, double t, doubl
     st->H = H;
     st->E_in = E_in;
     st->E_diss = E_diss;
+    st->E_ext = E_ext;
     st->time = t + h;
     fill_outputs(d, st);
     return fmi2OK;
@@ -1327,7 +1360,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     phFactor *f;
     const double t = currentCommunicationPoint, h = communicationStepSize;
     double *s0, *u, *rhs, *s1, *r, *sm, *hl, *dhl, *c2, *tmp, *ym;
-    double H, E_in, E_diss;
+    double H, E_in, E_diss, E_ext;
     int i, n, k;
     (void)noSetFMUStatePriorToCurrentPoint;
     ASSERT_STATE(DoStep);
@@ -1367,7 +1400,13 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     /* the midpoint sm = (s0 + s1)/2 solves M(h) sm - G hl = M0 s0 + (h/2) B u, Gc sm = Gc s0 / 2 with
      * hl = (h/2) lam (the step equation with s1 = 2 sm - s0): no product with M(h) when not refining */
     memset(r, 0, sizeof(double) * (size_t)n);
-    coo_apply(&d->B, u, r, 1.0);
+    if (d->ngain) {   /* the applied input g .* u */
+        const double *g = G_OF(st, d);
+        int q;
+        for (q = 0; q < d->B.nnz; q++) r[d->B.row[q]] += d->B.val[q] * (g[d->B.col[q]] * u[d->B.col[q]]);
+    } else {
+        coo_apply(&d->B, u, r, 1.0);
+    }
     if (inst->m0diag) {
         for (i = 0; i < n; i++) rhs[i] = inst->m0diag[i] * s0[i] + (0.5 * h) * r[i];
     } else {
@@ -1385,15 +1424,13 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     /* energy accounts from the midpoint */
     memset(ym, 0, sizeof(double) * (size_t)d->m);
     coo_apply(&d->Yo, sm, ym, 1.0);
-    {
-        double p = 0.0;
-        for (i = 0; i < d->m; i++) p += ym[i] * u[i];
-        E_in = st->E_in + h * p;
-    }
+    E_ext = st->E_ext;
+    E_in = st->E_in + port_energy(d, st, ym, u, h, &E_ext);
     E_diss = d->D.nnz ? st->E_diss + h * coo_quad(&d->D, sm) : st->E_diss;
     H = energy_of(d, inst->pdiag, s1);
     for (i = 0; i < k; i++) hl[i] = 2.0 * hl[i] / h;
-    if (!all_finite(s1, n) || !all_finite(hl, k) || !isfinite(H) || !isfinite(E_in) || !isfinite(E_diss)) {
+    if (!all_finite(s1, n) || !all_finite(hl, k) || !isfinite(H) || !isfinite(E_in) || !isfinite(E_diss)
+        || !isfinite(E_ext)) {
         logMessage(inst, fmi2Error, "fmi2DoStep: the step from t = %.16g with h = %.16g overflows (the state or its "
                    "energy would not be finite); step refused, state unchanged.", t, h);
         return fmi2Error;
@@ -1403,6 +1440,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     st->H = H;
     st->E_in = E_in;
     st->E_diss = E_diss;
+    st->E_ext = E_ext;
     st->time = t + h;
     fill_outputs(d, st);
     return fmi2OK;

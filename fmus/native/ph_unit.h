@@ -5,10 +5,10 @@
  * the state x otherwise) so that one implicit-midpoint step with held input u,
  * optional constraint forces G lam and constraint rows Gc s = 0 reads
  *
- *     (M0 + h M1) s1 = (M0 - h M1) s0 + h B u + h G lam,    Gc s1 = 0,
+ *     (M0 + h M1) s1 = (M0 - h M1) s0 + h B (g .* u) + h G lam,    Gc s1 = 0,
  *
  * with x = M0 s (M0 = Q^-1 or I), e = E s, y = Yo s = B^T e,
- * H = 1/2 s^T P s and e^T R e = s^T D s.  Every matrix is generated from the
+ * H = 1/2 s^T P s and e^T R e = s^T D s; g are the input gains (1 unless set).  Every matrix is generated from the
  * Python model (fmus/native/generate.py) in sparse triplet form; this file
  * and ph_unit.c contain no model of their own.
  *
@@ -31,7 +31,8 @@ enum {
     PH_INPUT = 1,    /* index into u */
     PH_OUTPUT = 2,   /* index into the output vector v = [Cout [s; lam]; H; E_in; E_diss] */
     PH_IC = 3,       /* initial-condition parameter: index into p, s0 = S0 p */
-    PH_CONST = 4     /* parameter or constant fixed by the build: index into const_real/int/str */
+    PH_CONST = 4,    /* parameter or constant fixed by the build: index into const_real/int/str */
+    PH_GAIN = 5      /* input gain parameter: index of the input it scales (the applied input is g u) */
 };
 
 typedef struct {
@@ -62,6 +63,10 @@ typedef struct {
     const char *const *const_str;
     int ncat;                /* log categories of the model description */
     const char *const *categories;
+    int ngain;               /* input gains: the dynamics see B (g .* u), the port power stays y^T u */
+    const int *gain_input;   /* ngain: the input each gain scales */
+    const double *gain_start;
+    int own_supply;          /* 1: output nlin + 3 is E_ext = sum h y_mid^T ((g - 1) .* u) */
 } phUnitData;
 
 extern const phUnitData PH_UNIT_DATA;
