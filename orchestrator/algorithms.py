@@ -215,9 +215,12 @@ class Coupling:
         r = self.row_of(U, Y1)
         if r and Y0 is self.Yv[r - 1]:
             res = self._Rpair @ self._pairs[r] - self._sources(t)[2]
-        else:
-            ru, a0, a1 = self._res_mats
-            res = ru * U + a0 @ Y0 + a1 @ Y1 - self.rhs(t)
+        else:   # the same product on an assembled pair (the same rounding as the fused case, whatever the sizes)
+            nu = self.nu
+            pair = np.empty(2 * (nu + self.ny))
+            pair[:nu] = 0.0
+            pair[nu:nu + self.ny], pair[nu + self.ny:2 * nu + self.ny], pair[2 * nu + self.ny:] = Y0, U, Y1
+            res = self._Rpair @ pair - self.rhs(t)
         if self.channels is not None:
             res -= self.channels.D
         return res

@@ -33,14 +33,6 @@ class BeamBase(PortHamiltonianSlave):
         self.add_real("phi_tip_0", "parameter", "initial tip rotation of that static shape [rad]; "
                                                 "range: any finite value", "rad", 0.0)
         self.n_torques = len(p.actuators)
-        #: actuator-gain parameter -> the input it scales (read by the native generator)
-        self.gain_inputs = {}
-        for i in range(1, self.n_torques + 1):
-            self.add_real(f"g_{i}", "parameter", f"actuator gain of torque port {i}: the torque applied to the beam is "
-                                                 f"g_{i}*tau_{i} while the port power stays tau_{i}*y_{i}, the "
-                                                 f"difference is booked in E_ext; 1: the nominal actuator; range: any "
-                                                 "finite value (dimensionless)", None, 1.0)
-            self.gain_inputs[f"g_{i}"] = f"tau_{i}"
         pw_b = f"power into the beam at b is F_b*v_b + T_b*w_b ({POWER_NOTE})"
         pw_a = f"power into the beam at a is -(F_a*v_a + T_a*w_a) ({POWER_NOTE})"
         self.add_real("v_b", "input", f"transverse velocity imposed at side b (z = L) [m/s]; {pw_b}", "m/s")
@@ -70,6 +62,15 @@ class BeamBase(PortHamiltonianSlave):
         self.add_real("E_ext", "output", "energy supplied inside the unit, not through its ports: the actuator gain "
                                          "error, sum of h*(g_i - 1)*tau_i*y_mid_i, so that H - H(0) = E_in + E_ext - "
                                          f"E_diss [J] ({POWER_NOTE})", "J")
+        # registered last: the value references of the other variables are those of builds without gains
+        #: actuator-gain parameter -> the input it scales (read by the native generator)
+        self.gain_inputs = {}
+        for i in range(1, self.n_torques + 1):
+            self.add_real(f"g_{i}", "parameter", f"actuator gain of torque port {i}: the torque applied to the beam is "
+                                                 f"g_{i}*tau_{i} while the port power stays tau_{i}*y_{i}, the "
+                                                 f"difference is booked in E_ext; 1: the nominal actuator; range: any "
+                                                 "finite value (dimensionless)", None, 1.0)
+            self.gain_inputs[f"g_{i}"] = f"tau_{i}"
 
     def input_gains(self, system):
         return input_gain_vector(system.input_names, [getattr(self, f"g_{i}") for i in range(1, self.n_torques + 1)])
