@@ -401,7 +401,8 @@ def _port(p, where, text, units, key):
 
 
 BUILD_KEYS = ("elements", "order", "theta_weight", "energy_weight", "state_weight", "input_weight", "passivity",
-              "reduction", "seed", "allow_failed_checks", "backend", "parameters", "design_parameters")
+              "reduction", "seed", "allow_failed_checks", "backend", "parameters", "design_parameters",
+              "design_elements")
 
 
 def _build_problems(p, build):
@@ -413,6 +414,11 @@ def _build_problems(p, build):
         _integer(p, "build.elements", build["elements"], ("build", "elements"), minimum=1)
     if "order" in build:
         _integer(p, "build.order", build["order"], ("build", "order"), minimum=1)
+    if "design_elements" in build:
+        _integer(p, "build.design_elements", build["design_elements"], ("build", "design_elements"), minimum=1)
+        if "design_parameters" not in build:
+            p.add("build.design_elements", "needs [build.design_parameters] (the plant the controller is designed "
+                  "for; design_elements is its mesh)", ("build", "design_elements"))
     for k in ("theta_weight", "energy_weight", "state_weight"):
         if k in build:
             _number(p, f"build.{k}", build[k], ("build", k), positive=True, allow_zero=True)
@@ -681,14 +687,15 @@ def design_plant(spec: SystemSpec):
     A scenario that sets ``[build.design_parameters]`` knowingly runs a controller
     designed for that (nominal) plant on the plant formed by its beam and object
     units (a robustness study); the defaults complete the table, N is
-    ``build.elements``. Raises ValueError (naming the parameter) if invalid.
+    ``build.design_elements`` (default ``build.elements``: a controller designed on a
+    coarser mesh than the true plant's sets it). Raises ValueError (naming the parameter) if invalid.
     """
     from fmus.parameters import PlantParameters
 
     dp = spec.build.get("design_parameters")
     if dp is None:
         return None
-    return PlantParameters.from_dict(dict(dp, N=int(spec.build.get("elements", 10))))
+    return PlantParameters.from_dict(dict(dp, N=int(spec.build.get("design_elements", spec.build.get("elements", 10)))))
 
 
 def validate_against_fmus(spec: SystemSpec, infos: dict, text: str = "") -> list:
