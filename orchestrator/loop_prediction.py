@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-__all__ = ["unit_step_maps", "loop_map", "sampled_growth_rate"]
+__all__ = ["unit_step_maps", "loop_map", "sampled_growth_rate", "controller_static_gain", "matched_impedance"]
 
 
 def unit_step_maps(A, B, C, h: float):
@@ -121,3 +121,26 @@ def sampled_growth_rate(plant, controller, h: float, steps: int, kind: str = "di
     M = loop_map(plant, controller, h, steps, kind, impedance, gain, sign)
     rho = float(np.abs(np.linalg.eigvals(M)).max())
     return math.log(rho) / h if rho > 0 else -math.inf
+
+
+def controller_static_gain(controller) -> np.ndarray:
+    """The controller's static gain :math:`D = C (-A)^{-1} B` (|G(j)| at 1 rad/s where A is singular)."""
+    A, B, C = _abc(controller)
+    try:
+        return C @ np.linalg.solve(-A, B)
+    except np.linalg.LinAlgError:
+        return np.abs(C @ np.linalg.solve(1j * np.eye(A.shape[0]) - A, B))
+
+
+def matched_impedance(controller, channel: int, controller_side_is_a: bool = False) -> float:
+    """Wave impedance of the bond of controller channel ``channel`` matched to the controller's static gain.
+
+    The controller end absorbs an arriving wave when it behaves like the resistor
+    :math:`\\beta_b`; with a static gain :math:`D_{ii}` (its output per unit of its input) that is
+    :math:`\\beta_b = |D_{ii}|`, i.e. b = 1/|D_ii| in units of the plant side (b is taken at side a:
+    :math:`|D_{ii}|` when the controller is side a). A zero gain gives b = 1.
+    """
+    g = abs(float(np.real(controller_static_gain(controller)[channel, channel])))
+    if not math.isfinite(g) or g <= 0.0:
+        return 1.0
+    return g if controller_side_is_a else 1.0 / g

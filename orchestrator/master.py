@@ -299,7 +299,8 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
     """
     algorithm = algorithm or spec.algorithm
     grid = TimeGrid(float(stop_time or spec.stop_time), float(step_size or spec.step_size), max_steps)
-    watchdog = (watchdog or spec.watchdog).resolved(algorithm)
+    watchdog = (watchdog or spec.watchdog).resolved(algorithm, any(b.delay > 0 and b.kind == "direct"
+                                                                   for b in spec.bonds))
     step_control = step_control or spec.step_control
     if step_control.mode != "fixed" and algorithm not in ("jacobi", "gauss-seidel"):
         raise ValueError(f"--step-control energy works with --algorithm jacobi or gauss-seidel; got {algorithm!r} "

@@ -97,7 +97,8 @@ class WatchdogSettings:
     Attributes
     ----------
     policy : {'stop', 'warn', 'off'} or None
-        None: ``stop`` for the explicit algorithms, ``warn`` for the implicit one.
+        None: ``stop`` for the explicit algorithms (and with delayed direct bonds), ``warn`` for the
+        implicit one.
     tolerance : float
         Allowed energy created by the coupling (per bond and in total), relative to
         the energy scale of the system (> 0).
@@ -112,8 +113,10 @@ class WatchdogSettings:
     floor: float = DEFAULT_ENERGY_FLOOR
     stop_factor: float = DEFAULT_STOP_FACTOR
 
-    def resolved(self, algorithm: str) -> "WatchdogSettings":
-        policy = self.policy or ("warn" if algorithm == "implicit" else "stop")
+    def resolved(self, algorithm: str, delayed: bool = False) -> "WatchdogSettings":
+        """The policy for a run: None becomes ``stop`` for the explicit algorithms and for a run with delayed
+        direct bonds (whose channels create energy whatever the algorithm), ``warn`` otherwise."""
+        policy = self.policy or ("warn" if algorithm == "implicit" and not delayed else "stop")
         return WatchdogSettings(policy, self.tolerance, self.floor, self.stop_factor)
 
 

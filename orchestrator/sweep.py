@@ -50,11 +50,18 @@ From the recorded co-simulation (``metric = "cosim"``), with
 
 Every sample also gets the closed-loop eigenvalues of the true plant (design
 model level) with the nominal controller (:func:`fmus.controller.design.closed_loop`,
-the model code the units use): ``eig_max_real``. With ``metric = "eigen"``
+the model code the units use): ``eig_max_real``. A sample with channel axes
+(``delay``, ``bond_kind``) or actuator gains gets instead the growth rate of the
+co-simulated loop, :math:`\ln\rho/h` of its one-step map
+(:func:`orchestrator.loop_prediction.sampled_growth_rate`: the implicit coupling,
+the delay lines, the wave ends, the gains), ``eig_method = "sampled"``. Wave bonds
+with ``impedance = "matched"`` get :math:`b_i = 1/|D_{ii}|` from the controller's static
+gain (:func:`orchestrator.loop_prediction.matched_impedance`). With ``metric = "eigen"``
 stability is decided by ``eig_max_real < 0`` and the step-response metrics come
 from the exact monolithic closed loop; ``check_subset`` samples (spread evenly)
-are co-simulated as well and the agreement is reported. The column
-``stable_by`` says which method decided.
+are co-simulated as well and the agreement is reported (for a sampled
+prediction only where the record can decide: :math:`|\sigma|\,T/4 \ge` ``DECISIVE``,
+column ``cosim_decisive``). The column ``stable_by`` says which method decided.
 
 A failing sample (a unit refusing a step, a design that cannot be built) is
 recorded with its status and message and never stops the sweep.
@@ -85,7 +92,7 @@ __all__ = ["run_sweep", "sweep_cli", "run_sample", "cosim_metrics", "monolithic"
 
 #: metric columns of the table, in order (axis columns come first)
 COLUMNS = ("index", "key", "design", "status", "error", "stable", "stable_by", "stable_cosim", "stable_eigen",
-           "eig_max_real", "growth_rate", "theta_b_peak", "theta_b_peak_time", "theta_b_final", "settling_2",
+           "eig_max_real", "eig_method", "cosim_decisive", "growth_rate", "theta_b_peak", "theta_b_peak_time", "theta_b_final", "settling_2",
            "settling_5", "tail_ratio", "deviation_ratio", "energy_residual", "energy_residual_rel",
            "bond_residual_sum", "max_constraint_violation", "steps", "run_wall_s", "sample_wall_s",
            "controller_passive", "plant_fingerprint", "controller_plant_fingerprint", "algorithm", "step_size",
@@ -96,6 +103,9 @@ OBJECT_OUTPUTS = ("q_2", "q_1", "v", "w")
 
 #: |ln(a4 / a3)| below this (3 % change of the deviation over the last quarter): the record cannot decide
 MARGINAL = 0.03
+#: a co-simulated check of a sampled prediction counts when |growth| x (record / 4) reaches this: slower
+#: modes change the amplitude by less over a quarter of the record than the faster transients do
+DECISIVE = 0.1
 
 
 class SweepInterrupted(RuntimeError):
@@ -361,9 +371,69 @@ def _rss_mb() -> float | None:
         return None
 
 
-def _sample_spec(scenario_name: str, scenario_text: str, sample: dict, nominal: dict):
+def _channel_bonds(spec, sample: dict, controller):
+    """(bond, delay, kind, impedance) of the sample's channel bonds; impedance "matched" from the controller."""
+    from .loop_prediction import matched_impedance
+
+    ch = sample.get("channel") or {}
+    names = ch.get("bonds") or []
+    ctrl = _roles(spec).get("Controller")
+    out = []
+    for b in spec.bonds:
+        if b.name not in names:
+            continue
+        kind = ch.get("bond_kind", b.kind)
+        delay = float(ch.get("delay", b.delay))
+        imp = ch.get("impedance", "matched")
+        if kind != "wave":
+            imp = None
+        elif imp == "matched":
+            a_is_ctrl = b.a_in.unit == ctrl
+            port = b.a_out if a_is_ctrl else b.b_out          # the controller's output u_i
+            idx = int(port.var.rsplit("_", 1)[1]) - 1
+            imp = matched_impedance(controller, idx, controller_side_is_a=a_is_ctrl)
+        else:
+            imp = float(imp)
+        out.append((b, delay, kind, imp))
+    return out
+
+
+def _sampled_prediction(spec, sample, params, controller) -> float:
+    """Growth rate of the co-simulated loop of the sample (orchestrator.loop_prediction).
+
+    The controller's bonds (in the order of the plant's torque inputs) must share one delay (whole steps)
+    and one kind; the prediction is that of the implicit coupling."""
+    from fmus.plant import assemble_plant
+
+    from .loop_prediction import sampled_growth_rate
+    from .system import delay_steps
+
+    h = float(sample["simulation"]["step_size"])
+    ctrl = _roles(spec).get("Controller")
+    chans = []
+    for b in spec.bonds:
+        if ctrl in (b.a_in.unit, b.b_in.unit):
+            plant_in = b.b_in if b.a_in.unit == ctrl else b.a_in           # the torque input tau_i
+            chans.append((int(plant_in.var.rsplit("_", 1)[1]), b))
+    chans = [b for _, b in sorted(chans, key=lambda c: c[0])]
+    delays = {delay_steps(b.delay, h) for b in chans}
+    kinds = {b.kind if b.delay > 0 else "direct" for b in chans}
+    signs = {b.sign if b.a_in.unit != ctrl else -b.sign for b in chans}   # as seen with the plant as side a
+    if len(delays) != 1 or None in delays or len(kinds) != 1 or len(signs) != 1:
+        raise ValueError("the sampled prediction needs one delay (a whole number of steps), one kind and one sign "
+                         f"on every controller bond; got delays {sorted(b.delay for b in chans)} s, kinds "
+                         f"{sorted(kinds)}")
+    kind = kinds.pop()
+    gains = [float(sample.get("unit", {}).get(f"g_{i}", 1.0)) for i in range(1, len(chans) + 1)]
+    imps = [b.impedance if b.a_in.unit != ctrl else 1.0 / b.impedance for b in chans] if kind == "wave" else None
+    return sampled_growth_rate(assemble_plant(params).restricted, controller, h, delays.pop(), kind, imps, gains,
+                               signs.pop())
+
+
+def _sample_spec(scenario_name: str, scenario_text: str, sample: dict, nominal: dict, controller=None):
     """The sample's scenario: the base scenario with its [build] table set to the true plant, the design
-    and the declared nominal plant of the controller."""
+    and the declared nominal plant of the controller; the channel bonds, actuator gains and the true
+    plant's mesh of the sample."""
     from .system import Port, parse_scenario
 
     d = os.path.join(_worker_dir(), "scenarios")
@@ -377,6 +447,17 @@ def _sample_spec(scenario_name: str, scenario_text: str, sample: dict, nominal: 
     spec.build = dict(spec.build, elements=N, parameters=dict(sample["plant"]),
                       design_parameters={k: v for k, v in nominal.items() if k not in ("N", "actuators")},
                       **sample["design"])
+    if sample.get("mesh"):   # the true plant on its own mesh, the controller designed on the nominal one
+        spec.build.update(elements=int(sample["mesh"]), design_elements=int(nominal["N"]))
+    if sample.get("channel"):
+        for b, delay, kind, imp in _channel_bonds(spec, sample, controller):
+            b.delay, b.kind, b.impedance = delay, kind, imp
+            if sample.get("_impedances") is not None and imp is not None:
+                sample["_impedances"][b.name] = imp
+    if sample.get("unit"):
+        roles = _roles(spec)
+        beam = roles.get("Beam") or roles.get("BeamClamped")
+        spec.units[beam].parameters.update(sample["unit"])
     obj = _roles(spec)["Object"]
     for var in OBJECT_OUTPUTS:
         if Port(obj, var) not in spec.record:
@@ -431,12 +512,19 @@ def run_sample(sample: dict, scenario: tuple, nominal: dict, plant_fmus: dict | 
         controller, _ = controller_from_dict(info)
         rec["controller_passive"] = bool(info.get("design", {}).get("controller", {}).get("passive"))
         rec["controller_plant_fingerprint"] = info["plant_fingerprint"]
-        params = PlantParameters.from_dict(dict(nominal, **sample["plant"]))
+        mesh = sample.get("mesh")
+        params = PlantParameters.from_dict(dict(nominal, **sample["plant"], **({"N": mesh} if mesh else {})))
         rec["plant_fingerprint"] = params.fingerprint()
-        eig = closed_loop_max_real(params, controller)
+        sample = dict(sample, _impedances={})
+        spec = _sample_spec(scenario[0], scenario[1], sample, nominal, controller)
+        if sample["_impedances"]:
+            rec["impedances"] = sample["_impedances"]
+        if sample.get("channel") or sample.get("unit"):
+            eig, rec["eig_method"] = _sampled_prediction(spec, sample, params, controller), "sampled"
+        else:
+            eig, rec["eig_method"] = closed_loop_max_real(params, controller), "continuous"
         rec["eig_max_real"] = eig
         rec["stable_eigen"] = bool(eig < 0.0)
-        spec = _sample_spec(scenario[0], scenario[1], sample, nominal)
         stop, h = float(sim["stop_time"]), float(sim["step_size"])
         twin_key = (rec["plant_fingerprint"], stop, h)
         if twin_key not in _WORKER["twins"]:
@@ -487,6 +575,13 @@ def run_sample(sample: dict, scenario: tuple, nominal: dict, plant_fmus: dict | 
             finally:
                 shutil.rmtree(out, ignore_errors=True)
                 _forget_plants()
+        if rec.get("eig_method") == "sampled" and rec.get("stable_cosim") is not None \
+                and abs(eig) * float(sim["stop_time"]) / 4 < DECISIVE:
+            # the predicted mode changes the amplitude by less than DECISIVE over a quarter of the record: the
+            # record cannot tell its sign from the decay of the faster transients; kept, not counted as a check
+            rec["cosim_decisive"] = False
+        elif rec.get("stable_cosim") is not None:
+            rec["cosim_decisive"] = True
         if metric == "eigen":
             rec["stable"], rec["stable_by"] = rec["stable_eigen"], "eigen"
         elif rec.get("stable_cosim") is not None:
@@ -530,8 +625,10 @@ def _toml(data: dict, prefix: str = "") -> list:
     return lines
 
 
-def sample_scenario_text(spec: SweepSpec, sample: Sample) -> str:
-    """A scenario file that reruns ``sample`` with ``python -m orchestrator run`` (it builds the FMUs)."""
+def sample_scenario_text(spec: SweepSpec, sample: Sample, record: dict | None = None) -> str:
+    """A scenario file that reruns ``sample`` with ``python -m orchestrator run`` (it builds the FMUs).
+
+    ``record``: the sample's record, for the wave impedances the worker chose ("matched")."""
     import tomllib
 
     data = tomllib.loads(spec.scenario_text)
@@ -547,7 +644,24 @@ def sample_scenario_text(spec: SweepSpec, sample: Sample) -> str:
     extra = {k: v for k, v in sample.design.items() if k not in build}
     build["parameters"] = dict(sample.plant)
     build["design_parameters"] = spec.nominal.physical()
+    if sample.mesh:
+        build["elements"], build["design_elements"] = int(sample.mesh), int(spec.nominal.N)
     data["build"] = build
+    if sample.unit:
+        beam = next((n for n, u in data.get("units", {}).items()
+                     if os.path.splitext(os.path.basename(u.get("fmu", "")))[0] in ("Beam", "BeamClamped")), None)
+        if beam is not None:
+            data["units"][beam].setdefault("parameters", {}).update(sample.unit)
+    if sample.channel:
+        imps = (record or {}).get("impedances", {})
+        for b in data.get("bonds", []):
+            if b.get("name") in spec.channels:
+                b["delay"] = float(sample.channel.get("delay", b.get("delay", 0.0)))
+                b["kind"] = sample.channel.get("bond_kind", b.get("kind", "direct"))
+                b.pop("impedance", None)
+                if b["kind"] == "wave":
+                    imp = sample.channel.get("impedance")
+                    b["impedance"] = float(imps.get(b["name"], 1.0) if imp == "matched" else imp)
     head = [f"# Sample {sample.index} of sweep {spec.name} (key {sample.key}): the true plant in [build.parameters],",
             "# the controller designed for the nominal plant [build.design_parameters]."]
     if extra:
@@ -735,7 +849,7 @@ def run_sweep(spec: SweepSpec, out: str, scheduler: str | None = None, workers: 
                             with open(os.path.join(sd, f"sample{s.index:05d}.csv"), "w") as f:
                                 f.write(series)
                             with open(os.path.join(sd, f"sample{s.index:05d}.toml"), "w") as f:
-                                f.write(sample_scenario_text(spec, s))
+                                f.write(sample_scenario_text(spec, s, rec))
                         sink.write(json.dumps(rec) + "\n")
                         sink.flush()
                         os.fsync(sink.fileno())
@@ -826,13 +940,16 @@ def _submit(client, spec: SweepSpec, todo, cosim_idx, fmu_dir) -> dict:
         cosim = s.index in cosim_idx
         pf = None
         if cosim:
-            pkey = _blob_key(dict(nominal, **s.plant), src)
+            true_plant = dict(nominal, **s.plant, **({"N": s.mesh} if s.mesh else {}))
+            pkey = _blob_key(true_plant, src)
             if pkey not in plants:
                 plants[pkey] = _cached_or_submit(client, fmu_dir, f"plant_{pkey}", plant_names, build_plant_fmus,
-                                                 dict(nominal, **s.plant), plant_names)
+                                                 true_plant, plant_names)
             pf = plants[pkey]
         sd = {"index": s.index, "key": s.key, "axes": s.axes, "design_label": s.design_label, "plant": s.plant,
-              "design": s.design, "simulation": s.simulation, "design_key": dkey}
+              "design": s.design, "simulation": s.simulation, "design_key": dkey,
+              "channel": dict(s.channel, bonds=list(spec.channels)) if s.channel else {}, "unit": s.unit,
+              "mesh": s.mesh}
         fut = client.submit(run_sample, sd, scenario, nominal, pf, designs[dkey], cosim, spec.keep, spec.metric,
                             key=f"sample-{s.key}", pure=False)
         futures[fut] = s
@@ -876,8 +993,12 @@ def write_outputs(spec: SweepSpec, out: str, records: dict, complete: bool, wall
     except ImportError:
         pass
     summary = _summary(spec, rows, complete, wall, workers, ran)
+    if any(a.kind in ("channel", "unit", "mesh") for a in spec.axes):
+        summary["channel_maps"] = channel_maps(spec, rows)
     try:
         files += _figures(spec, out, rows)
+        if "channel_maps" in summary:
+            files += _channel_figures(spec, out, summary["channel_maps"])
     except Exception as exc:  # noqa: BLE001 - a figure problem must not lose the table
         summary["figure_error"] = f"{type(exc).__name__}: {exc}"
     summary["files"] = files + ["sweep.json", "records.jsonl"]
@@ -898,7 +1019,8 @@ def _summary(spec, rows, complete, wall, workers, ran) -> dict:
                             "failed": sum(1 for r in rs if r.get("status") != "ok"),
                             "controller_passive": next((r.get("controller_passive") for r in rs
                                                         if r.get("controller_passive") is not None), None)}
-    checked = [r for r in rows if r.get("stable_cosim") is not None and r.get("stable_eigen") is not None]
+    checked = [r for r in rows if r.get("stable_cosim") is not None and r.get("stable_eigen") is not None
+               and r.get("cosim_decisive", True)]
     agree = sum(1 for r in checked if r["stable_cosim"] == r["stable_eigen"])
     headline = "; ".join(f"{lab}: stable in {d['stable']} of {d['samples']} samples"
                          + (f" ({d['undecided']} undecided)" if d["undecided"] else "") for lab, d in by_design.items())
@@ -913,6 +1035,93 @@ def _summary(spec, rows, complete, wall, workers, ran) -> dict:
             "axes": [a.name for a in spec.axes], "wall_time_s": wall, "samples_run_now": ran, "workers": workers,
             "failures": [{"index": r["index"], "design": r.get("design"), "error": r.get("error")}
                          for r in rows if r.get("status") != "ok"][:50]}
+
+
+def _is_nominal_gain(r) -> bool:
+    return all(r.get(f"axis:g_{i}", 1.0) == 1.0 for i in (1, 2, 3))
+
+
+def channel_maps(spec: SweepSpec, rows) -> dict:
+    """Per design and bond kind: the verdict of every (delay, N) cell at nominal actuator gains, and the
+    fraction of the actuator-gain draws (not the nominal one) that stay stable in each cell."""
+    axes = {a.name: a for a in spec.axes}
+    delays = list(axes["delay"].values) if "delay" in axes and axes["delay"].values else [None]
+    meshes = list(axes["N"].values) if "N" in axes and axes["N"].values else [None]
+    kinds = list(axes["bond_kind"].values) if "bond_kind" in axes and axes["bond_kind"].values else [None]
+    out = {}
+    for label, _ in spec.designs:
+        for kind in kinds:
+            cells, gains = [], []
+            for d in delays:
+                for n in meshes:
+                    rs = [r for r in rows if r.get("design") == label and (kind is None or r.get("axis:bond_kind") == kind)
+                          and (d is None or r.get("axis:delay") == d) and (n is None or r.get("axis:N") == n)]
+                    nom = [r for r in rs if _is_nominal_gain(r)]
+                    drawn = [r for r in rs if not _is_nominal_gain(r)]
+                    v = nom[0] if nom else None
+                    cells.append({"delay": d, "N": n, "stable": None if v is None else v.get("stable"),
+                                  "eig_max_real": None if v is None else v.get("eig_max_real"),
+                                  "stable_cosim": None if v is None else v.get("stable_cosim")})
+                    if drawn:
+                        gains.append({"delay": d, "N": n, "draws": len(drawn),
+                                      "stable": sum(1 for r in drawn if r.get("stable") is True)})
+            out[f"{label}/{kind or 'bonds'}"] = {"design": label, "bond_kind": kind, "nominal_gains": cells,
+                                                 "gain_draws": gains}
+    return out
+
+
+def _channel_figures(spec: SweepSpec, out: str, maps: dict) -> list:
+    """stability_delay_map.png (verdict per delay x mesh at nominal gains) and gain_robustness.png (stable
+    fraction of the gain draws per delay x mesh), one panel per design (columns) and bond kind (rows)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    labels = [lab for lab, _ in spec.designs]
+    kinds = sorted({m["bond_kind"] for m in maps.values()}, key=lambda k: (k != "direct", str(k)))
+    files = []
+    for name, what in (("stability_delay_map.png", "nominal_gains"), ("gain_robustness.png", "gain_draws")):
+        if what == "gain_draws" and not any(m["gain_draws"] for m in maps.values()):
+            continue
+        fig, axs = plt.subplots(len(kinds), len(labels), figsize=(3.6 * len(labels), 3.0 * len(kinds)),
+                                squeeze=False)
+        for i, kind in enumerate(kinds):
+            for j, lab in enumerate(labels):
+                a = axs[i][j]
+                m = maps[f"{lab}/{kind or 'bonds'}"]
+                cells = m[what]
+                ds = sorted({c["delay"] for c in cells}, key=lambda x: (x is None, x))
+                ns = sorted({c["N"] for c in cells}, key=lambda x: (x is None, x))
+                for c in cells:
+                    x, y = ds.index(c["delay"]), ns.index(c["N"])
+                    if what == "nominal_gains":
+                        face = {True: "tab:green", False: "tab:red", None: "0.6"}[c["stable"]]
+                        g = c["eig_max_real"]
+                        text = "" if g is None else f"{g:+.1e}"
+                    else:
+                        frac = c["stable"] / c["draws"] if c["draws"] else 0.0
+                        face = (1.0 - frac, 0.25 + 0.5 * frac, 0.2)
+                        text = f"{c['stable']}/{c['draws']}"
+                    a.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, facecolor=face, edgecolor="white"))
+                    a.text(x, y, text, ha="center", va="center", fontsize=6, color="white")
+                a.set_xlim(-0.5, len(ds) - 0.5)
+                a.set_ylim(-0.5, len(ns) - 0.5)
+                a.set_xticks(range(len(ds)), ["" if d is None else f"{1e3 * d:g}" for d in ds], fontsize=7)
+                a.set_yticks(range(len(ns)), ["" if n is None else str(n) for n in ns], fontsize=7)
+                a.set_title(f"{lab}, {kind or 'bonds'} bonds", fontsize=9)
+                if i == len(kinds) - 1:
+                    a.set_xlabel("bond delay [ms]")
+                if j == 0:
+                    a.set_ylabel("true-plant mesh N")
+        fig.suptitle(f"{spec.name}: " + ("verdict at nominal actuator gains (number: growth rate of the "
+                                         "co-simulated loop, 1/s)" if what == "nominal_gains" else
+                                         "stable fraction of the actuator-gain draws"), fontsize=10)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, name), dpi=110)
+        plt.close(fig)
+        files.append(name)
+    return files
 
 
 def _heatmap(a, rs, ax_x, ax_y, colors) -> None:

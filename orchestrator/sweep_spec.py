@@ -7,8 +7,11 @@ A sweep file (TOML, see ``scenarios/quick_sweep.toml``) has::
     metric = "cosim" | "eigen"           # how stability is decided (see orchestrator.sweep)
     keep = "none" | "failures" | "all"   # which samples keep their time series
     check_subset = 4                     # metric = "eigen": samples also co-simulated as a check
+    channels = ["actuator_1", ...]       # the bonds the delay and bond_kind axes set (default: the controller's)
+    impedance = "matched" | b            # wave impedance of those bonds (see orchestrator.sweep)
     [simulation]  stop_time, step_size, algorithm      (override the base scenario's)
-    [sampling]    method = "grid" | "monte-carlo" | "latin-hypercube", samples, seed
+    [sampling]    method = "grid" | "monte-carlo" | "latin-hypercube", samples, seed,
+                  nominal = true (one more draw: every distribution axis at its nominal value)
     [axes]        NAME = [v, ...] | {values = [...], relative = bool}
                   | {distribution = "uniform" | "log-uniform" | "normal", low, high | mean, std, relative}
     [[designs]]   label, and build settings (order, state_weight, ..., passivity)
@@ -18,7 +21,12 @@ Axis names: the physical plant parameters of :data:`fmus.parameters.PARAMETER_IN
 perturbed values while the controller stays designed for the nominal plant of
 the base scenario's ``[build]`` table; ``relative = true`` makes the values
 multiples of the nominal value), the simulation settings ``algorithm`` and
-``step_size``, and every design (build) setting that
+``step_size``; the channel settings ``delay`` (seconds, a multiple of the step, as
+the ``delay`` key of a ``[[bonds]]`` entry) and ``bond_kind`` (``direct`` or
+``wave``) of the ``channels`` bonds; ``N``, the mesh of the true plant (the
+controller stays designed on the base scenario's mesh); the actuator gains
+``g_1``, ``g_2``, ``g_3`` of the beam unit (parameters of the Beam FMU, no
+rebuild); and every design (build) setting that
 :func:`orchestrator.build.build_fmus` accepts (read from its signature, so new
 design keywords are accepted as soon as the builder has them).
 
@@ -44,7 +52,8 @@ import numpy as np
 
 from fmus.parameters import PARAMETER_INFO, PlantParameters, range_problems
 
-from .system import ALGORITHMS, ScenarioError, SystemSpec, _number, _Problems, parse_scenario, toml_key_lines
+from .system import (ALGORITHMS, BOND_KINDS, ScenarioError, SystemSpec, _number, _Problems, delay_problem,
+                     parse_scenario, toml_key_lines)
 
 __all__ = ["SweepError", "SweepSpec", "Sample", "load_sweep", "parse_sweep", "design_keys", "METRICS", "KEEP",
            "SAMPLING", "DISTRIBUTIONS"]
@@ -54,6 +63,12 @@ KEEP = ("none", "failures", "all")
 SAMPLING = ("grid", "monte-carlo", "latin-hypercube")
 DISTRIBUTIONS = ("uniform", "log-uniform", "normal")
 SIM_AXES = ("algorithm", "step_size")
+#: axes of the bonds named by the sweep's ``channels`` (orchestrator.channels)
+CHANNEL_AXES = ("delay", "bond_kind")
+#: the true plant's mesh
+MESH_AXES = ("N",)
+#: parameters of the beam unit set per sample (no rebuild)
+UNIT_AXES = ("g_1", "g_2", "g_3")
 #: build_fmus arguments that are not design settings
 _NOT_DESIGN = {"params", "out", "force", "names"}
 
@@ -141,6 +156,12 @@ class Sample:
     plant: dict
     design: dict
     simulation: dict
+    #: delay and kind of the sweep's channel bonds (empty: the base scenario's bonds)
+    channel: dict = field(default_factory=dict)
+    #: beam unit parameters (actuator gains)
+    unit: dict = field(default_factory=dict)
+    #: the true plant's mesh (None: the base scenario's)
+    mesh: int | None = None
 
 
 @dataclass
@@ -161,6 +182,11 @@ class SweepSpec:
     seed: int
     simulation: dict
     samples: list = field(default_factory=list)
+    #: bonds the channel axes set, and their wave impedance ("matched" or a number)
+    channels: list = field(default_factory=list)
+    impedance: object = "matched"
+    #: draw 0 holds every distribution axis at its nominal value (plant: nominal, actuator gains: 1)
+    nominal_draw: bool = False
 
     @property
     def digest(self) -> str:
@@ -173,9 +199,11 @@ class SweepSpec:
         return [a for a in self.axes if a.kind == "plant"]
 
 
-def _sample_key(plant, design, simulation, metric) -> str:
-    text = json.dumps({"plant": plant, "design": design, "simulation": simulation, "metric": metric},
-                      sort_keys=True, default=repr)
+def _sample_key(plant, design, simulation, metric, extra=None) -> str:
+    body = {"plant": plant, "design": design, "simulation": simulation, "metric": metric}
+    if extra:   # channel, unit and mesh settings (absent: the key of a sweep without them is unchanged)
+        body["extra"] = extra
+    text = json.dumps(body, sort_keys=True, default=repr)
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
@@ -185,12 +213,19 @@ def _axis(p, name, raw, dkeys, design_defaults):
         kind = "plant"
     elif name in SIM_AXES:
         kind = "simulation"
+    elif name in CHANNEL_AXES:
+        kind = "channel"
+    elif name in MESH_AXES:
+        kind = "mesh"
+    elif name in UNIT_AXES:
+        kind = "unit"
     elif name in dkeys:
         kind = "design"
     else:
         p.add(where, "unknown axis; allowed: the plant parameters " + ", ".join(PARAMETER_INFO)
-              + "; the simulation settings " + ", ".join(SIM_AXES) + "; the design settings " + ", ".join(dkeys),
-              f"{name} =")
+              + "; the simulation settings " + ", ".join(SIM_AXES) + "; the channel settings "
+              + ", ".join(CHANNEL_AXES) + "; the true plant's mesh N; the actuator gains " + ", ".join(UNIT_AXES)
+              + "; the design settings " + ", ".join(dkeys), f"{name} =")
         return None
     if isinstance(raw, list):
         raw = {"values": raw}
@@ -210,9 +245,9 @@ def _axis(p, name, raw, dkeys, design_defaults):
     ax = Axis(name, kind, relative=relative)
     if "distribution" in raw:
         dist = raw["distribution"]
-        if kind not in ("plant",) and name != "step_size" and not isinstance(design_defaults.get(name), float):
-            p.add(f"{where}.distribution", "a distribution needs a real-valued axis (a plant parameter, step_size "
-                  "or a real design weight)", f"{name} =")
+        if kind not in ("plant", "unit") and name != "step_size" and not isinstance(design_defaults.get(name), float):
+            p.add(f"{where}.distribution", "a distribution needs a real-valued axis (a plant parameter, step_size, "
+                  "an actuator gain or a real design weight)", f"{name} =")
             return None
         if dist not in DISTRIBUTIONS:
             p.add(f"{where}.distribution", f"must be one of {', '.join(DISTRIBUTIONS)}; got {dist!r}", f"{name} =")
@@ -243,10 +278,24 @@ def _axis(p, name, raw, dkeys, design_defaults):
     ok = []
     for i, v in enumerate(values):
         w = f"{where}.values[{i + 1}]"
-        if kind == "plant" or name == "step_size":
+        if kind in ("plant", "unit") or name == "step_size":
             x = _number(p, w, v, f"{name} =")
             if x is not None:
                 ok.append(x)
+        elif name == "delay":
+            x = _number(p, w, v, f"{name} =", positive=True)
+            if x is not None:
+                ok.append(x)
+        elif name == "bond_kind":
+            if v not in BOND_KINDS:
+                p.add(w, f"must be one of {', '.join(BOND_KINDS)}; got {v!r}", f"{name} =")
+            else:
+                ok.append(v)
+        elif name == "N":
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                p.add(w, f"must be an integer >= 1 (elements of the true plant's beam); got {v!r}", f"{name} =")
+            else:
+                ok.append(v)
         elif name == "algorithm":
             if v not in ALGORITHMS:
                 p.add(w, f"must be one of {', '.join(ALGORITHMS)}; got {v!r}", f"{name} =")
@@ -304,7 +353,7 @@ def parse_sweep(path: str, text: str) -> SweepSpec:
         raise SweepError(path, [f"TOML syntax error: {exc}"]) from None
     p = _SweepProblems(text)
     top = ("name", "description", "scenario", "metric", "keep", "check_subset", "simulation", "sampling", "axes",
-           "designs")
+           "designs", "channels", "impedance")
     _unknown_keys(p, "", data, top, "section or key")
     dkeys = design_keys()
     # ---- base scenario
@@ -372,7 +421,11 @@ def parse_sweep(path: str, text: str) -> SweepSpec:
     if not isinstance(sampling, dict):
         p.add("sampling", "must be a table", "[sampling]")
         sampling = {}
-    _unknown_keys(p, "sampling", sampling, ("method", "samples", "seed"))
+    _unknown_keys(p, "sampling", sampling, ("method", "samples", "seed", "nominal"))
+    nominal_draw = sampling.get("nominal", False)
+    if not isinstance(nominal_draw, bool):
+        p.add("sampling.nominal", f"must be true or false; got {nominal_draw!r}", "nominal")
+        nominal_draw = False
     method = sampling.get("method", "grid")
     if method not in SAMPLING:
         p.add("sampling.method", f"must be one of {', '.join(SAMPLING)}; got {method!r}", "method")
@@ -398,6 +451,7 @@ def parse_sweep(path: str, text: str) -> SweepSpec:
               "latin-hypercube)", "method")
     if method != "grid" and not dist_axes and n_draws:
         p.add("sampling.method", f"{method} needs at least one distribution axis", "method")
+    channels, impedance = _channel_settings(p, data, scenario, axes)
     for a in axes:
         if a.kind == "design" and a.values is not None:
             for i, v in enumerate(a.values):
@@ -436,7 +490,8 @@ def parse_sweep(path: str, text: str) -> SweepSpec:
     # ---- every plant the sweep will build must be valid (all problems now, not when a sample runs)
     spec = SweepSpec(str(data.get("name", os.path.splitext(os.path.basename(path))[0])),
                      str(data.get("description", "")), path, scenario, scen_text or "", nominal, axes, designs,
-                     metric, keep, check_subset, method, int(n_draws or 0), seed, simulation)
+                     metric, keep, check_subset, method, int(n_draws or 0), seed, simulation, channels=channels,
+                     impedance=impedance, nominal_draw=nominal_draw)
     if scenario is not None:
         for a in axes:
             for unit, u in scenario.units.items():
@@ -455,6 +510,33 @@ def parse_sweep(path: str, text: str) -> SweepSpec:
     return spec
 
 
+def _channel_settings(p, data, scenario, axes):
+    """``channels`` (bond names; default: every bond joining the controller unit) and ``impedance``."""
+    raw = data.get("channels")
+    names = [b.name for b in scenario.bonds] if scenario is not None else []
+    if raw is None:
+        ctrl = set(_unit_roles(scenario).get("Controller", [])) if scenario is not None else set()
+        chans = [b.name for b in scenario.bonds if {b.a_in.unit, b.b_in.unit} & ctrl] if scenario is not None else []
+    elif not isinstance(raw, list) or not all(isinstance(x, str) for x in raw) or not raw:
+        p.add("channels", f"must be a non-empty list of bond names; got {raw!r}", "channels")
+        chans = []
+    else:
+        chans = list(raw)
+        for x in chans:
+            if scenario is not None and x not in names:
+                p.add("channels", f"bond {x!r} is not a bond of the base scenario ({', '.join(names)})", "channels")
+    imp = data.get("impedance", "matched")
+    if imp != "matched" and (isinstance(imp, bool) or not isinstance(imp, (int, float)) or not imp > 0
+                             or not np.isfinite(imp)):
+        p.add("impedance", f"must be \"matched\" or a number > 0 (the wave impedance of the channel bonds); "
+              f"got {imp!r}", "impedance")
+        imp = "matched"
+    if any(a.kind == "channel" for a in axes) and not chans and scenario is not None:
+        p.add("channels", "the delay and bond_kind axes need bonds to set (none joins a controller unit; "
+              "list them in channels = [...])", "channels")
+    return chans, imp if isinstance(imp, str) else float(imp)
+
+
 def _draws(spec: SweepSpec) -> list:
     """The distribution axes' values: one dict per draw (empty list of axes -> one empty draw)."""
     dist = [a for a in spec.axes if a.distribution]
@@ -469,7 +551,11 @@ def _draws(spec: SweepSpec) -> list:
         u = rng.random((n, d))
     u = np.clip(u, 1e-12, 1 - 1e-12)
     cols = [a.draw(u[:, j]) for j, a in enumerate(dist)]
-    return [{a.name: float(cols[j][i]) for j, a in enumerate(dist)} for i in range(n)]
+    draws = [{a.name: float(cols[j][i]) for j, a in enumerate(dist)} for i in range(n)]
+    if spec.nominal_draw:
+        draws.insert(0, {a.name: (1.0 if a.relative or a.kind == "unit" else float(getattr(spec.nominal, a.name)))
+                         for a in dist})
+    return draws
 
 
 def _samples(spec: SweepSpec, base_design: dict, dkeys: dict) -> list:
@@ -487,16 +573,26 @@ def _samples(spec: SweepSpec, base_design: dict, dkeys: dict) -> list:
         design.update(base_design)
         design.update(dset)
         simulation = dict(spec.simulation)
+        channel, unit, mesh = {}, {}, None
         for a in list_axes + dist_axes:
             v = shown[a.name]
             if a.kind == "plant":
                 plant[a.name] = float(v) * nominal[a.name] if a.relative else float(v)
             elif a.kind == "design":
                 design[a.name] = v
+            elif a.kind == "channel":
+                channel[a.name] = v
+            elif a.kind == "unit":
+                unit[a.name] = float(v)
+            elif a.kind == "mesh":
+                mesh = int(v)
             else:
                 simulation[a.name] = v
-        out.append(Sample(len(out), _sample_key(plant, design, simulation, spec.metric), shown, label, plant,
-                          design, simulation))
+        if channel and spec.impedance is not None:
+            channel["impedance"] = spec.impedance
+        extra = {k: v for k, v in (("channel", channel), ("unit", unit), ("mesh", mesh)) if v}
+        out.append(Sample(len(out), _sample_key(plant, design, simulation, spec.metric, extra), shown, label, plant,
+                          design, simulation, channel, unit, mesh))
     return out
 
 
@@ -507,12 +603,17 @@ def _check_samples(p, spec: SweepSpec) -> None:
         for problem in range_problems(s.plant):
             name = problem.split()[1]
             bad.setdefault(name, (s.index, problem))
+        delay = s.channel.get("delay", 0.0)
+        if delay:   # the same rule as a [[bonds]] entry's delay key, against the sample's step
+            msg = delay_problem("axes", float(delay), float(s.simulation["step_size"]))
+            if msg is not None:
+                bad.setdefault("delay", (s.index, msg.split(".delay ", 1)[1]))
         if not s.simulation["step_size"] <= s.simulation["stop_time"]:
             bad.setdefault("step_size", (s.index, f"step_size {s.simulation['step_size']:g} exceeds the stop time "
                                                   f"{s.simulation['stop_time']:g}"))
     for name, (i, problem) in bad.items():
         count = sum(1 for s in spec.samples if any(q.split()[1] == name for q in range_problems(s.plant))) \
-            if name != "step_size" else None
+            if name not in ("step_size", "delay") else None
         p.add(f"axes.{name}" if any(a.name == name for a in spec.axes) else "simulation",
               f"sample {i + 1}: {problem}" + (f" ({count} sample(s) affected)" if count else ""), f"{name} =")
     seen = {}
