@@ -82,6 +82,7 @@ SI_UNITS = {
     "N.m/rad": ({"kg": 1, "m": 2, "s": -2, "rad": -1}, "rotational stiffness"),
     "N.s/m": ({"kg": 1, "s": -1}, "translational damping"),
     "N.m.s/rad": ({"kg": 1, "m": 2, "s": -1, "rad": -1}, "rotational damping"),
+    "1": ({}, "dimensionless ratio (actuator gain)"),
 }
 
 #: log category -> description; every message is logged under logStatus<its status>

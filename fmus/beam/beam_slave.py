@@ -69,7 +69,7 @@ class BeamBase(PortHamiltonianSlave):
             self.add_real(f"g_{i}", "parameter", f"actuator gain of torque port {i}: the torque applied to the beam is "
                                                  f"g_{i}*tau_{i} while the port power stays tau_{i}*y_{i}, the "
                                                  f"difference is booked in E_ext; 1: the nominal actuator; range: any "
-                                                 "finite value (dimensionless)", None, 1.0)
+                                                 "finite value", "1", 1.0)
             self.gain_inputs[f"g_{i}"] = f"tau_{i}"
 
     def input_gains(self, system):

@@ -65,7 +65,9 @@ def test_beam_ports_match_the_issue(fmu_dir):
     u = open_unit(fmu_dir, "Beam")
     try:
         assert u.names("input") == ["v_b", "w_b", "F_a", "T_a", "tau_1", "tau_2", "tau_3"]
-        assert u.names("output") == ["F_b", "T_b", "v_a", "w_a", "y_1", "y_2", "y_3", "H", "E_in", "E_diss"]
+        assert u.names("output") == ["F_b", "T_b", "v_a", "w_a", "y_1", "y_2", "y_3", "H", "E_in", "E_diss",
+                                     "E_ext"]
+        assert {"g_1", "g_2", "g_3"} <= set(u.names("parameter"))
         assert {"L", "rho", "I_rho", "EI", "K", "N"} <= set(u.names("parameter"))
         assert u.get_string("plant_fingerprint") == PlantParameters().fingerprint()
     finally:
