@@ -345,9 +345,9 @@ def _build_bytes(params_dict: dict, names, design: dict) -> dict:
         return {name: open(path, "rb").read() for name, (path, _) in res.items()}
 
 
-def build_plant_fmus(params_dict: dict, names) -> dict:
-    """Dask task: the true plant's unit FMUs (e.g. Beam, Object) as bytes."""
-    return _build_bytes(params_dict, names, {})
+def build_plant_fmus(params_dict: dict, names, backend: str = "pythonfmu") -> dict:
+    """Dask task: the true plant's unit FMUs (e.g. Beam, Object) as bytes (``backend``: the design's)."""
+    return _build_bytes(params_dict, names, {} if backend == "pythonfmu" else {"backend": backend})
 
 
 def build_controller_fmu(nominal_dict: dict, design: dict) -> dict:
@@ -426,8 +426,13 @@ def _sampled_prediction(spec, sample, params, controller) -> float:
     kind = kinds.pop()
     gains = [float(sample.get("unit", {}).get(f"g_{i}", 1.0)) for i in range(1, len(chans) + 1)]
     imps = [b.impedance if b.a_in.unit != ctrl else 1.0 / b.impedance for b in chans] if kind == "wave" else None
-    return sampled_growth_rate(assemble_plant(params).restricted, controller, h, delays.pop(), kind, imps, gains,
-                               signs.pop())
+    cache = _WORKER.setdefault("restricted", {})
+    fp = params.fingerprint()
+    if fp not in cache:
+        if len(cache) > 16:
+            cache.clear()
+        cache[fp] = assemble_plant(params).restricted
+    return sampled_growth_rate(cache[fp], controller, h, delays.pop(), kind, imps, gains, signs.pop())
 
 
 def _sample_spec(scenario_name: str, scenario_text: str, sample: dict, nominal: dict, controller=None):
@@ -527,14 +532,17 @@ def run_sample(sample: dict, scenario: tuple, nominal: dict, plant_fmus: dict | 
         rec["stable_eigen"] = bool(eig < 0.0)
         stop, h = float(sim["stop_time"]), float(sim["step_size"])
         twin_key = (rec["plant_fingerprint"], stop, h)
-        if twin_key not in _WORKER["twins"]:
+        if not cosim and rec["eig_method"] == "sampled":
+            pass   # the monolithic closed loop has no delay line and no gain error: no step metrics to give
+        elif twin_key not in _WORKER["twins"]:
             if len(_WORKER["twins"]) > 64:
                 _WORKER["twins"].clear()
             _WORKER["twins"][twin_key] = monolithic(spec, params, None, stop, h)
-        twin = _WORKER["twins"][twin_key]
+        twin = _WORKER["twins"].get(twin_key)
         if not cosim:
-            cl = monolithic(spec, params, controller, stop, h)
-            rec.update(_step_metrics(cl["time"], cl["q_2"], twin["q_2"]))
+            if rec["eig_method"] != "sampled":
+                cl = monolithic(spec, params, controller, stop, h)
+                rec.update(_step_metrics(cl["time"], cl["q_2"], twin["q_2"]))
         else:
             if isinstance(plant_fmus, str):
                 raise RunFailed(f"building the plant FMUs failed: {plant_fmus}")
@@ -941,10 +949,11 @@ def _submit(client, spec: SweepSpec, todo, cosim_idx, fmu_dir) -> dict:
         pf = None
         if cosim:
             true_plant = dict(nominal, **s.plant, **({"N": s.mesh} if s.mesh else {}))
-            pkey = _blob_key(true_plant, src)
+            backend = str(s.design.get("backend", "pythonfmu"))
+            pkey = _blob_key(true_plant, src, *([backend] if backend != "pythonfmu" else []))
             if pkey not in plants:
                 plants[pkey] = _cached_or_submit(client, fmu_dir, f"plant_{pkey}", plant_names, build_plant_fmus,
-                                                 true_plant, plant_names)
+                                                 true_plant, plant_names, backend)
             pf = plants[pkey]
         sd = {"index": s.index, "key": s.key, "axes": s.axes, "design_label": s.design_label, "plant": s.plant,
               "design": s.design, "simulation": s.simulation, "design_key": dkey,

@@ -464,7 +464,7 @@ def parse_sweep(path: str, text: str) -> SweepSpec:
         raw_designs = []
     base_design = {}
     if scenario is not None:
-        for k in ("order", "state_weight", "input_weight", "passivity"):
+        for k in ("order", "state_weight", "input_weight", "passivity", "backend"):
             if k in scenario.build and k in dkeys:
                 base_design[k] = scenario.build[k]
     for i, d in enumerate(raw_designs):

@@ -1,0 +1,145 @@
+"""Benchmark: the cost of delayed and wave bonds per macro step, and the delay/gain sweep's throughput.
+
+Part 1 (callgrind, load-independent): instructions per macro step of ``run_system`` on the closed-loop
+scenario with native units, the three actuator bonds direct, direct with a 10 ms delay, and wave bonds
+(matched impedance) with a 10 ms delay, for jacobi and implicit:
+
+    (instructions of a run of --long steps - those of --short steps) / (--long - --short)
+
+and the ratio wave / direct (the target of issue 21: <= 1.2).
+
+Part 2 (wall clock, under ``flock /tmp/bench.lock``): the quick variant of
+``scenarios/robustness_delay_gain.toml`` (delays 0 and 20 ms, N = 10, 2 + 1 gain draws, 8 samples
+co-simulated) with native units on 2 Dask workers: samples per minute, eigenvalue-only and co-simulated.
+
+Run: python benchmarks/bench_channels.py [--short 500] [--long 3000] [--skip-callgrind] [--skip-sweep]
+"""
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+#: one run of the closed loop (argv: fmu_dir case steps root), the actuator bonds set by the case
+_RUN = r"""
+import os, sys, tempfile
+from orchestrator.system import load_scenario
+from orchestrator.master import run_system
+fmu_dir, case, steps, root = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+kind, alg = case.split(":")
+spec = load_scenario(os.path.join(root, "scenarios", "closed_loop_step.toml"))
+imp = [float(x) for x in os.environ["BENCH_IMPEDANCE"].split(",")]
+for b in spec.bonds:
+    if b.name.startswith("actuator") and kind != "direct":
+        b.delay = 0.01
+        b.kind = "wave" if kind == "wave" else "direct"
+        b.impedance = imp[int(b.name[-1]) - 1] if kind == "wave" else None
+paths = {n: os.path.join(fmu_dir, u.fmu) for n, u in spec.units.items()}
+run_system(spec, tempfile.mkdtemp(), algorithm=alg, stop_time=steps * 0.01, step_size=0.01, progress=False,
+           paths=paths, watchdog=__import__("orchestrator.observers", fromlist=["x"]).WatchdogSettings("off"))
+"""
+
+
+def _impedance(fmu_dir):
+    import json
+    import zipfile
+
+    from fmus.controller.model import controller_from_dict
+    from orchestrator.loop_prediction import matched_impedance
+
+    with zipfile.ZipFile(os.path.join(fmu_dir, "Controller.fmu")) as z:
+        c = controller_from_dict(json.loads(z.read("resources/build_info.json"))["controller"])[0]
+    return [matched_impedance(c, i) for i in range(3)]
+
+
+def instructions(fmu_dir, case, steps, imp):
+    with tempfile.TemporaryDirectory() as tmp:
+        script = os.path.join(tmp, "run_case.py")
+        with open(script, "w") as f:
+            f.write(_RUN)
+        env = dict(os.environ, PYTHONPATH=ROOT, BENCH_IMPEDANCE=",".join(repr(x) for x in imp))
+        r = subprocess.run(["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", sys.executable,
+                            script, fmu_dir, case, str(steps), ROOT], capture_output=True, text=True, env=env,
+                           cwd=tmp)
+    if r.returncode == 0:
+        for line in r.stderr.splitlines():
+            if "Collected :" in line:
+                return int(line.split()[-1].replace(",", ""))
+    raise RuntimeError(f"callgrind run failed ({case}, {steps} steps, exit {r.returncode}): {r.stderr[-800:]}")
+
+
+def part1(fmu_dir, short, long):
+    imp = _impedance(fmu_dir)
+    print(f"instructions per macro step (callgrind, ({long} - {short}) steps), native units, closed loop, "
+          f"actuator bonds (wave impedance {', '.join(f'{b:.4g}' for b in imp)})")
+    for alg in ("jacobi", "implicit"):
+        row = {}
+        for kind in ("direct", "delayed", "wave"):
+            row[kind] = (instructions(fmu_dir, f"{kind}:{alg}", long, imp)
+                         - instructions(fmu_dir, f"{kind}:{alg}", short, imp)) / (long - short)
+        print(f"   {alg:9s} direct {row['direct'] / 1e3:8.1f} k   direct, 10 ms {row['delayed'] / 1e3:8.1f} k   "
+              f"wave, 10 ms {row['wave'] / 1e3:8.1f} k   wave / direct {row['wave'] / row['direct']:.3f}   "
+              f"wave / delayed direct {row['wave'] / row['delayed']:.3f}")
+
+
+def part2():
+    from orchestrator.sweep import run_sweep
+    from orchestrator.sweep_spec import load_sweep
+
+    sys.path.insert(0, os.path.join(ROOT, "tests", "integration"))
+    from test_sweep_channels import quick_text
+
+    text = quick_text()
+    base = os.path.join(ROOT, "scenarios", "closed_loop_step.toml")
+    with tempfile.TemporaryDirectory() as tmp:
+        scen = open(base).read().replace('reduction = "ecm"', 'reduction = "ecm"\nbackend = "native"')
+        scen = scen.replace('compare_with = "open_loop_step.toml"', "")
+        sp = os.path.join(tmp, "closed_loop_native.toml")
+        with open(sp, "w") as f:
+            f.write(scen)
+        for label, check in (("eigenvalues only", 0), ("8 samples co-simulated", 8)):
+            t = re.sub(r"(?m)^check_subset = .*$", f"check_subset = {check}", text).replace(base, sp)
+            path = os.path.join(tmp, f"quick{check}.toml")
+            with open(path, "w") as f:
+                f.write(t)
+            spec = load_sweep(path)
+            out = os.path.join(tmp, f"out{check}")
+            run_sweep(spec, out + "_warm", workers=2, progress=False)     # builds the FMUs once (not timed)
+            shutil.copytree(os.path.join(out + "_warm", "fmus"), os.path.join(out, "fmus"))
+            t0 = time.perf_counter()
+            s = run_sweep(spec, out, workers=2, progress=False)
+            wall = time.perf_counter() - t0
+            print(f"   sweep quick variant, {label}: {s['done']} samples in {wall:.1f} s on {s['workers']} workers "
+                  f"= {60 * s['done'] / wall:.0f} samples/min (cluster start-up included)")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--short", type=int, default=500)
+    ap.add_argument("--long", type=int, default=3000)
+    ap.add_argument("--skip-callgrind", action="store_true")
+    ap.add_argument("--skip-sweep", action="store_true")
+    args = ap.parse_args(argv)
+    from fmus.parameters import PlantParameters
+    from orchestrator.build import build_fmus
+
+    fmu_dir = os.path.join(ROOT, "build", "fmus-native")
+    build_fmus(PlantParameters(), 4, fmu_dir, backend="native")
+    if not args.skip_callgrind:
+        if shutil.which("valgrind") is None:
+            print("valgrind is needed for part 1 (apt install valgrind)", file=sys.stderr)
+            return 2
+        part1(fmu_dir, args.short, args.long)
+    if not args.skip_sweep:
+        part2()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
