@@ -25,6 +25,7 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 #: one run of the closed loop (argv: fmu_dir case steps root), the actuator bonds set by the case
 _RUN = r"""
@@ -59,19 +60,9 @@ def _impedance(fmu_dir):
 
 
 def instructions(fmu_dir, case, steps, imp):
-    with tempfile.TemporaryDirectory() as tmp:
-        script = os.path.join(tmp, "run_case.py")
-        with open(script, "w") as f:
-            f.write(_RUN)
-        env = dict(os.environ, PYTHONPATH=ROOT, BENCH_IMPEDANCE=",".join(repr(x) for x in imp))
-        r = subprocess.run(["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", sys.executable,
-                            script, fmu_dir, case, str(steps), ROOT], capture_output=True, text=True, env=env,
-                           cwd=tmp)
-    if r.returncode == 0:
-        for line in r.stderr.splitlines():
-            if "Collected :" in line:
-                return int(line.split()[-1].replace(",", ""))
-    raise RuntimeError(f"callgrind run failed ({case}, {steps} steps, exit {r.returncode}): {r.stderr[-800:]}")
+    from bench_master_instructions import instructions as counted
+
+    return counted(ROOT, fmu_dir, case, steps, _RUN, {"BENCH_IMPEDANCE": ",".join(repr(x) for x in imp)})
 
 
 def part1(fmu_dir, short, long):

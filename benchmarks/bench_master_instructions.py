@@ -73,13 +73,14 @@ for u in units.values():
 """
 
 
-def instructions(tree, fmu_dir, case, steps):
-    """Instructions callgrind counts for one run (the sources of ``tree`` first on the path)."""
+def instructions(tree, fmu_dir, case, steps, script_text=_RUN, env=None):
+    """Instructions callgrind counts for one run (the sources of ``tree`` first on the path) of
+    ``script_text`` (argv: fmu_dir case steps tree; ``env``: extra environment variables)."""
     with tempfile.TemporaryDirectory() as tmp:
         script = os.path.join(tmp, "run_case.py")
         with open(script, "w") as f:
-            f.write(_RUN)
-        env = dict(os.environ, PYTHONPATH=tree)
+            f.write(script_text)
+        env = dict(os.environ, PYTHONPATH=tree, **(env or {}))
         r = subprocess.run(["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", sys.executable,
                             script, fmu_dir, case, str(steps), tree], capture_output=True, text=True, env=env,
                            cwd=tmp)

@@ -30,7 +30,8 @@ import math
 
 import numpy as np
 
-__all__ = ["unit_step_maps", "loop_map", "sampled_growth_rate", "controller_static_gain", "matched_impedance"]
+__all__ = ["unit_step_maps", "loop_map", "loop_response", "sampled_growth_rate", "controller_static_gain",
+           "matched_impedance"]
 
 
 def unit_step_maps(A, B, C, h: float):
@@ -52,7 +53,7 @@ def _abc(system, gain=None):
 
 
 def loop_map(plant, controller, h: float, steps: int, kind: str = "direct", impedance=None, gain=None,
-             sign: float = -1.0) -> np.ndarray:
+             sign: float = -1.0, reference: bool = False) -> np.ndarray:
     """One-step map of the co-simulated loop (plant and controller pH systems, channels of ``steps`` steps).
 
     Parameters
@@ -71,6 +72,9 @@ def loop_map(plant, controller, h: float, steps: int, kind: str = "direct", impe
         Actuator gains.
     sign : float
         The bonds' sign (the shipped scenarios: -1, torque = reference - controller output).
+    reference : bool
+        Append the held references r on the torques (sources, constant) to the state: the map is then
+        affine in the original state, r+ = r.
     """
     Ap, Bp, Cp = _abc(plant, gain)
     Ac, Bc, Cc = _abc(controller)
@@ -80,18 +84,20 @@ def loop_map(plant, controller, h: float, steps: int, kind: str = "direct", impe
     d = int(steps)
     s = float(sign)
     nz = npl + nc + 2 * m * d
-    Z = np.eye(nz)
+    nt = nz + (m if reference else 0)
+    Z = np.eye(nt)
     xp, xc = Z[:npl], Z[npl:npl + nc]
-    hist = Z[npl + nc:].reshape(d, 2, m, nz) if d else None   # hist[j - 1] = (sent by plant, by controller), age j
+    r = Z[nz:] if reference else np.zeros((m, nt))
+    hist = Z[npl + nc:nz].reshape(d, 2, m, nt) if d else None   # hist[j - 1] = (sent by plant, by controller), age j
     if d == 0:
         if kind == "wave":   # a wave bond without delay is the direct bond
             kind = "direct"
         # tau = s yc, uc = -s yp with yp = Ep xp + Fp tau, yc = Ec xc + Fc uc: solve the 2m x 2m interface
         K = np.block([[np.eye(m), -s * Fc], [s * Fp, np.eye(m)]])
-        rhs = np.vstack([s * (Ec @ xc), -s * (Ep @ xp)])
+        rhs = np.vstack([s * (Ec @ xc), -s * (Ep @ xp + Fp @ r)])
         sol = np.linalg.solve(K, rhs)
         tau, uc = sol[:m], sol[m:]
-        return np.vstack([Pp @ xp + Gp @ tau, Pc @ xc + Gc @ uc])
+        return np.vstack([Pp @ xp + Gp @ (tau + r), Pc @ xc + Gc @ uc] + ([r] if reference else []))
     vp_old, vc_old = hist[d - 1, 0], hist[d - 1, 1]
     if kind == "direct":
         tau, uc = s * vc_old, -s * vp_old
@@ -100,19 +106,19 @@ def loop_map(plant, controller, h: float, steps: int, kind: str = "direct", impe
         ba, bb = b, 1.0 / b
         # (I + diag(1/beta) F) u = diag(sqrt(2/beta)) a* - diag(1/beta) E x
         tau = np.linalg.solve(np.eye(m) + Fp / ba[:, None],
-                              np.sqrt(2.0 / ba)[:, None] * (-s * vc_old) - (Ep @ xp) / ba[:, None])
+                              np.sqrt(2.0 / ba)[:, None] * (-s * vc_old) - (Ep @ xp + Fp @ r) / ba[:, None])
         uc = np.linalg.solve(np.eye(m) + Fc / bb[:, None],
                              np.sqrt(2.0 / bb)[:, None] * (s * vp_old) - (Ec @ xc) / bb[:, None])
     else:
         raise ValueError(f"kind must be 'direct' or 'wave'; got {kind!r}")
-    yp, yc = Ep @ xp + Fp @ tau, Ec @ xc + Fc @ uc
+    yp, yc = Ep @ xp + Fp @ (tau + r), Ec @ xc + Fc @ uc
     if kind == "direct":
         vp, vc = yp, yc
     else:
         vp = (ba[:, None] * tau - yp) / np.sqrt(2.0 * ba)[:, None]
         vc = (bb[:, None] * uc - yc) / np.sqrt(2.0 * bb)[:, None]
-    new_hist = np.concatenate([np.stack([vp, vc])[None], hist[:-1]]).reshape(2 * m * d, nz)
-    return np.vstack([Pp @ xp + Gp @ tau, Pc @ xc + Gc @ uc, new_hist])
+    new_hist = np.concatenate([np.stack([vp, vc])[None], hist[:-1]]).reshape(2 * m * d, nt)
+    return np.vstack([Pp @ xp + Gp @ (tau + r), Pc @ xc + Gc @ uc, new_hist] + ([r] if reference else []))
 
 
 def sampled_growth_rate(plant, controller, h: float, steps: int, kind: str = "direct", impedance=None, gain=None,
@@ -121,6 +127,25 @@ def sampled_growth_rate(plant, controller, h: float, steps: int, kind: str = "di
     M = loop_map(plant, controller, h, steps, kind, impedance, gain, sign)
     rho = float(np.abs(np.linalg.eigvals(M)).max())
     return math.log(rho) / h if rho > 0 else -math.inf
+
+
+def loop_response(plant, controller, h: float, steps: int, n: int, rows, reference, kind: str = "direct",
+                  impedance=None, gain=None, sign: float = -1.0) -> np.ndarray:
+    """The co-simulated loop's response from rest to the held references ``reference`` on the torques (sources
+    switched on at t = 0), by iterating the affine :func:`loop_map`: ``rows @ x_plant`` at t = 0, h, ..., n h.
+
+    It equals the co-simulation with the implicit algorithm to rounding (the test of the prediction)."""
+    M = loop_map(plant, controller, h, steps, kind, impedance, gain, sign, reference=True)
+    m = len(reference)
+    z = np.zeros(M.shape[0])
+    z[-m:] = reference
+    npl = plant.nstates
+    rows = np.asarray(rows, dtype=float)
+    out = np.empty((n + 1, rows.shape[0]))
+    for k in range(n + 1):
+        out[k] = rows @ z[:npl]
+        z = M @ z
+    return out
 
 
 def controller_static_gain(controller) -> np.ndarray:

@@ -61,7 +61,12 @@ stability is decided by ``eig_max_real < 0`` and the step-response metrics come
 from the exact monolithic closed loop; ``check_subset`` samples (spread evenly)
 are co-simulated as well and the agreement is reported (for a sampled
 prediction only where the record can decide: :math:`|\sigma|\,T/4 \ge` ``DECISIVE``,
-column ``cosim_decisive``). The column ``stable_by`` says which method decided.
+column ``cosim_decisive``). A co-simulated sample with a sampled prediction is also
+compared step by step with the recursion of its predicted one-step map from the
+same sources (``prediction_error``, relative to the peak of theta_b; summary
+``prediction_vs_cosim``): when they agree to ``PREDICTION_TOL`` the map's
+eigenvalues are those of the co-simulation, whatever the record can show of a
+slow mode. The column ``stable_by`` says which method decided.
 
 A failing sample (a unit refusing a step, a design that cannot be built) is
 recorded with its status and message and never stops the sweep.
@@ -92,11 +97,11 @@ __all__ = ["run_sweep", "sweep_cli", "run_sample", "cosim_metrics", "monolithic"
 
 #: metric columns of the table, in order (axis columns come first)
 COLUMNS = ("index", "key", "design", "status", "error", "stable", "stable_by", "stable_cosim", "stable_eigen",
-           "eig_max_real", "eig_method", "cosim_decisive", "growth_rate", "theta_b_peak", "theta_b_peak_time", "theta_b_final", "settling_2",
-           "settling_5", "tail_ratio", "deviation_ratio", "energy_residual", "energy_residual_rel",
-           "bond_residual_sum", "max_constraint_violation", "steps", "run_wall_s", "sample_wall_s",
-           "controller_passive", "plant_fingerprint", "controller_plant_fingerprint", "algorithm", "step_size",
-           "worker", "worker_rss_mb")
+           "eig_max_real", "eig_method", "cosim_decisive", "prediction_error", "growth_rate", "theta_b_peak",
+           "theta_b_peak_time", "theta_b_final", "settling_2", "settling_5", "tail_ratio", "deviation_ratio",
+           "energy_residual", "energy_residual_rel", "bond_residual_sum", "max_constraint_violation", "steps",
+           "run_wall_s", "sample_wall_s", "controller_passive", "plant_fingerprint",
+           "controller_plant_fingerprint", "algorithm", "step_size", "worker", "worker_rss_mb")
 
 #: the object outputs watched for the stability verdict
 OBJECT_OUTPUTS = ("q_2", "q_1", "v", "w")
@@ -398,14 +403,41 @@ def _channel_bonds(spec, sample: dict, controller):
     return out
 
 
-def _sampled_prediction(spec, sample, params, controller) -> float:
-    """Growth rate of the co-simulated loop of the sample (orchestrator.loop_prediction).
-
-    The controller's bonds (in the order of the plant's torque inputs) must share one delay (whole steps)
-    and one kind; the prediction is that of the implicit coupling."""
+def _prediction_error(spec, sample, params, controller, theta):
+    """max |theta_b(co-simulation) - theta_b(recursion of the predicted one-step map)| / max |theta_b|, or None
+    when the scenario is not the map's case (references switched on at t = 0 on the torques, from rest)."""
     from fmus.plant import assemble_plant
 
-    from .loop_prediction import sampled_growth_rate
+    from .loop_prediction import loop_response
+
+    roles = _roles(spec)
+    beam = roles.get("Beam") or roles.get("BeamClamped")
+    if any(float(v) != 0.0 for u in spec.units.values() for k, v in u.parameters.items() if k.endswith("_0")):
+        return None
+    r = np.zeros(3)
+    for src in spec.sources:
+        if src.input.unit != beam or not src.input.var.startswith("tau_"):
+            return None
+        if src.kind == "constant" or (src.kind == "step" and src.start <= 0.0):
+            r[int(src.input.var[4:]) - 1] += src.value
+        else:
+            return None
+    h = float(sample["simulation"]["step_size"])
+    d, kind, imps, gains, sign = _loop_settings(spec, sample)
+    plant = assemble_plant(params)
+    rows = plant.output_rows("constrained", ("theta_b",)) @ plant.to_physical("eliminated")
+    n = len(theta) - 1
+    pred = loop_response(plant.level("eliminated"), controller, h, d, n, rows, r, kind, imps, gains, sign)[:, 0]
+    theta = np.asarray(theta, dtype=float)
+    if not np.all(np.isfinite(theta)):
+        return None
+    return float(np.abs(theta - pred).max() / max(np.abs(theta).max(), 1e-300))
+
+
+def _loop_settings(spec, sample):
+    """(delay in steps, kind, impedances at the plant side, actuator gains, sign with the plant as side a) of
+    the controller's bonds, in the order of the plant's torque inputs; they must share one delay (whole steps),
+    one kind and one sign."""
     from .system import delay_steps
 
     h = float(sample["simulation"]["step_size"])
@@ -426,13 +458,24 @@ def _sampled_prediction(spec, sample, params, controller) -> float:
     kind = kinds.pop()
     gains = [float(sample.get("unit", {}).get(f"g_{i}", 1.0)) for i in range(1, len(chans) + 1)]
     imps = [b.impedance if b.a_in.unit != ctrl else 1.0 / b.impedance for b in chans] if kind == "wave" else None
+    return delays.pop(), kind, imps, gains, signs.pop()
+
+
+def _sampled_prediction(spec, sample, params, controller) -> float:
+    """Growth rate of the co-simulated loop of the sample (orchestrator.loop_prediction; the implicit coupling)."""
+    from fmus.plant import assemble_plant
+
+    from .loop_prediction import sampled_growth_rate
+
+    d, kind, imps, gains, sign = _loop_settings(spec, sample)
     cache = _WORKER.setdefault("restricted", {})
     fp = params.fingerprint()
     if fp not in cache:
         if len(cache) > 16:
             cache.clear()
         cache[fp] = assemble_plant(params).restricted
-    return sampled_growth_rate(cache[fp], controller, h, delays.pop(), kind, imps, gains, signs.pop())
+    return sampled_growth_rate(cache[fp], controller, float(sample["simulation"]["step_size"]), d, kind, imps,
+                               gains, sign)
 
 
 def _sample_spec(scenario_name: str, scenario_text: str, sample: dict, nominal: dict, controller=None):
@@ -578,6 +621,9 @@ def run_sample(sample: dict, scenario: tuple, nominal: dict, plant_fmus: dict | 
                 if keep == "all" or (keep == "failures" and failure is not None):
                     series = open(csv_path).read() if os.path.exists(csv_path) else None
                 rec.update(cosim_metrics(cols, energy, obj, twin, failure))
+                if rec["eig_method"] == "sampled" and f"{obj}.q_2" in cols:
+                    rec["prediction_error"] = _prediction_error(spec, sample, params, controller,
+                                                                cols[f"{obj}.q_2"])
                 if failure is not None and series:
                     rec["error"] += "; time series kept"
             finally:
@@ -1040,6 +1086,7 @@ def _summary(spec, rows, complete, wall, workers, ran) -> dict:
             "controller)" if spec.metric == "eigen" else "the co-simulation record (decay of the object outputs "
             "over the last two quarters)", "headline": headline, "designs": by_design,
             "eigen_vs_cosim": {"checked": len(checked), "agree": agree},
+            "prediction_vs_cosim": _prediction_check(rows),
             "nominal_plant_fingerprint": spec.nominal.fingerprint(), "sampling": spec.method, "seed": spec.seed,
             "axes": [a.name for a in spec.axes], "wall_time_s": wall, "samples_run_now": ran, "workers": workers,
             "failures": [{"index": r["index"], "design": r.get("design"), "error": r.get("error")}
@@ -1131,6 +1178,17 @@ def _channel_figures(spec: SweepSpec, out: str, maps: dict) -> list:
         plt.close(fig)
         files.append(name)
     return files
+
+
+#: a co-simulation equals the recursion of its predicted one-step map when they differ by less than this
+#: (relative to the peak of theta_b): then the map's eigenvalues are the co-simulation's
+PREDICTION_TOL = 1e-8
+
+
+def _prediction_check(rows) -> dict:
+    errs = [r["prediction_error"] for r in rows if isinstance(r.get("prediction_error"), float)]
+    return {"checked": len(errs), "agree": sum(1 for e in errs if e <= PREDICTION_TOL), "tolerance": PREDICTION_TOL,
+            "max_error": max(errs) if errs else None}
 
 
 def _heatmap(a, rs, ax_x, ax_y, colors) -> None:
@@ -1276,6 +1334,10 @@ def sweep_cli(args) -> int:
     if s["eigen_vs_cosim"]["checked"]:
         print(f"  eigenvalue and co-simulation verdicts agree on {s['eigen_vs_cosim']['agree']} of "
               f"{s['eigen_vs_cosim']['checked']} samples")
+    pc = s.get("prediction_vs_cosim") or {}
+    if pc.get("checked"):
+        print(f"  the co-simulation equals the recursion of the predicted loop map on {pc['agree']} of "
+              f"{pc['checked']} samples (largest difference {pc['max_error']:.1e} of the theta_b peak)")
     print(f"  wrote {out}/" + f", {out}/".join(s["files"]))
     if s["failed"]:
         print(f"warning: {s['failed']} sample(s) failed (status and message in sweep.csv); first: "

@@ -278,27 +278,19 @@ def _axis(p, name, raw, dkeys, design_defaults):
     ok = []
     for i, v in enumerate(values):
         w = f"{where}.values[{i + 1}]"
-        if kind in ("plant", "unit") or name == "step_size":
-            x = _number(p, w, v, f"{name} =")
+        if kind in ("plant", "unit") or name in ("step_size", "delay"):
+            x = _number(p, w, v, f"{name} =", positive=name == "delay")
             if x is not None:
                 ok.append(x)
-        elif name == "delay":
-            x = _number(p, w, v, f"{name} =", positive=True)
-            if x is not None:
-                ok.append(x)
-        elif name == "bond_kind":
-            if v not in BOND_KINDS:
-                p.add(w, f"must be one of {', '.join(BOND_KINDS)}; got {v!r}", f"{name} =")
+        elif name in ("algorithm", "bond_kind"):
+            choices = ALGORITHMS if name == "algorithm" else BOND_KINDS
+            if v not in choices:
+                p.add(w, f"must be one of {', '.join(choices)}; got {v!r}", f"{name} =")
             else:
                 ok.append(v)
         elif name == "N":
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 p.add(w, f"must be an integer >= 1 (elements of the true plant's beam); got {v!r}", f"{name} =")
-            else:
-                ok.append(v)
-        elif name == "algorithm":
-            if v not in ALGORITHMS:
-                p.add(w, f"must be one of {', '.join(ALGORITHMS)}; got {v!r}", f"{name} =")
             else:
                 ok.append(v)
         else:

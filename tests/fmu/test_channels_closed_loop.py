@@ -16,7 +16,7 @@ from fmus.metrics import response_metrics
 from fmus.parameters import PlantParameters
 from fmus.plant import assemble_plant
 from orchestrator.lifecycle import read_csv
-from orchestrator.loop_prediction import sampled_growth_rate
+from orchestrator.loop_prediction import loop_response, sampled_growth_rate
 from orchestrator.master import RunFailed, run_system
 from orchestrator.observers import WatchdogSettings
 from orchestrator.system import load_scenario
@@ -91,3 +91,25 @@ def test_direct_bonds_10ms_on_n40_unstable_and_stopped(native_dir, beam40, tmp_p
     # the same plant and delay with wave bonds: predicted stable
     assert sampled_growth_rate(plant, _controller(native_dir), 0.01, 1, "wave", IMPEDANCE) < 0
     assert "actuator" in str(info.value)
+
+
+@pytest.mark.parametrize("kind,gains", [("direct", None), ("wave", (0.6, 1.7, 1.2))])
+def test_cosimulation_is_the_predicted_loop_map(native_dir, tmp_path, kind, gains):
+    """The co-simulated closed loop (implicit, 20 ms bond delay = 2 steps, actuator gains) equals the recursion of
+    the one-step map whose eigenvalues the sweep uses, to rounding."""
+    spec = _spec(kind, 0.02, 10.0)
+    if gains:
+        spec.units["beam"].parameters.update({f"g_{i}": g for i, g in enumerate(gains, start=1)})
+    res = run_system(spec, str(tmp_path / kind), paths=_paths(native_dir), progress=False,
+                     watchdog=WatchdogSettings("off"))
+    q = np.asarray(read_csv(os.path.join(res.out, "results.csv"))["object.q_2"])
+    plant = assemble_plant(PlantParameters())
+    rows = plant.output_rows("constrained", ("theta_b",)) @ plant.to_physical("eliminated")
+    pred = loop_response(plant.level("eliminated"), _controller(native_dir), 0.01, 2, len(q) - 1, rows,
+                         [1.0, 1.0, 1.0], kind, IMPEDANCE if kind == "wave" else None, gains)[:, 0]
+    assert np.abs(q - pred).max() <= 1e-10 * np.abs(q).max()
+    if gains:   # the beam books its gain error, and the total balance with the line still closes
+        e = res.energy
+        assert abs(e["units"]["beam"]["E_ext"]) > 1e-3 * e["energy_scale"]
+        assert abs(e["units"]["beam"]["balance_residual"]) <= 1e-12 * e["energy_scale"]
+        assert abs(e["total_residual"]) <= 1e-12 * e["energy_scale"]

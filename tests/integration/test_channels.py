@@ -155,3 +155,18 @@ def test_channel_problems_against_the_run(fmu_dir, tmp_path):
     with pytest.raises(ScenarioError, match="needs fixed steps"):
         run_system(spec, str(tmp_path / "b"), step_control=StepControlSettings("energy"), progress=False)
     assert not os.path.exists(tmp_path / "a") and not os.path.exists(tmp_path / "b")
+
+
+def test_zero_delay_wave_bond_with_energy_step_control(fmu_dir, tmp_path):
+    """delay 0: the wave bond is the direct bond, so it works with --step-control energy (the same steps; a short
+    run: on this pair the controller takes about 1.6e4 steps per second, its bond power crossing zero)."""
+    from orchestrator.step_control import StepControlSettings
+
+    runs = {}
+    for kind, imp in (("wave", 2.0), ("direct", None)):
+        res = run_system(pair_scenario(fmu_dir, kind=kind, impedance=imp, algorithm="jacobi", stop=0.02),
+                         str(tmp_path / kind), step_control=StepControlSettings("energy", tolerance=1e-2),
+                         progress=False)
+        runs[kind] = res.energy
+    assert runs["wave"]["step_control"]["accepted"] == runs["direct"]["step_control"]["accepted"] > 0
+    assert runs["wave"]["bond_residual_sum"] == runs["direct"]["bond_residual_sum"]
