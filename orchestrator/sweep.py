@@ -1082,9 +1082,11 @@ def _summary(spec, rows, complete, wall, workers, ran) -> dict:
     n_ok = sum(1 for r in rows if r.get("status") == "ok")
     return {"name": spec.name, "description": spec.description, "complete": complete and len(rows) == len(spec.samples),
             "samples": len(spec.samples), "done": len(rows), "ok": n_ok, "failed": len(rows) - n_ok,
-            "metric": spec.metric, "stability_decided_by": "eigenvalues of the closed loop (true plant, nominal "
-            "controller)" if spec.metric == "eigen" else "the co-simulation record (decay of the object outputs "
-            "over the last two quarters)", "headline": headline, "designs": by_design,
+            "metric": spec.metric, "stability_decided_by": ("eigenvalues of the co-simulated loop (its one-step "
+            "map: true plant, nominal controller, delay lines, wave ends, actuator gains)" if any(
+                r.get("eig_method") == "sampled" for r in rows) else "eigenvalues of the closed loop (true plant, "
+            "nominal controller)") if spec.metric == "eigen" else "the co-simulation record (decay of the object "
+            "outputs over the last two quarters)", "headline": headline, "designs": by_design,
             "eigen_vs_cosim": {"checked": len(checked), "agree": agree},
             "prediction_vs_cosim": _prediction_check(rows),
             "nominal_plant_fingerprint": spec.nominal.fingerprint(), "sampling": spec.method, "seed": spec.seed,
