@@ -12,7 +12,9 @@ Part 2 (wall clock, under ``flock /tmp/bench.lock``): the quick variant of
 ``scenarios/robustness_delay_gain.toml`` (delays 0 and 20 ms, N = 10, 2 + 1 gain draws, 8 samples
 co-simulated) with native units on 2 Dask workers: samples per minute, eigenvalue-only and co-simulated.
 
-Run: python benchmarks/bench_channels.py [--short 500] [--long 3000] [--skip-callgrind] [--skip-sweep]
+With ``--timing`` also the wall time per macro step of the same three cases, interleaved, best of 5.
+
+Run: python benchmarks/bench_channels.py [--short 500] [--long 3000] [--skip-callgrind] [--skip-sweep] [--timing]
 """
 import argparse
 import os
@@ -79,6 +81,37 @@ def part1(fmu_dir, short, long):
               f"wave / delayed direct {row['wave'] / row['delayed']:.3f}")
 
 
+def part1_timing(fmu_dir, steps=3000, repeats=5):
+    """Wall time per macro step, the three bond kinds interleaved, best of ``repeats`` (run under flock)."""
+    import json
+
+    from orchestrator.master import run_system
+    from orchestrator.observers import WatchdogSettings
+    from orchestrator.system import load_scenario
+
+    imp = _impedance(fmu_dir)
+    print(f"wall time per macro step (best of {repeats}, {steps} steps, run_system loop time), native units")
+    for alg in ("jacobi", "implicit"):
+        best = {}
+        for _ in range(repeats):
+            for kind in ("direct", "delayed", "wave"):
+                spec = load_scenario(os.path.join(ROOT, "scenarios", "closed_loop_step.toml"))
+                for b in spec.bonds:
+                    if b.name.startswith("actuator") and kind != "direct":
+                        b.delay, b.kind = 0.01, "wave" if kind == "wave" else "direct"
+                        b.impedance = imp[int(b.name[-1]) - 1] if kind == "wave" else None
+                paths = {n: os.path.join(fmu_dir, u.fmu) for n, u in spec.units.items()}
+                with tempfile.TemporaryDirectory() as out:
+                    run_system(spec, out, algorithm=alg, stop_time=steps * 0.01, step_size=0.01, progress=False,
+                               paths=paths, watchdog=WatchdogSettings("off"))
+                    with open(os.path.join(out, "energy.json")) as f:
+                        per = json.load(f)["loop_time_s"] / steps
+                best[kind] = min(best.get(kind, float("inf")), per)
+        print(f"   {alg:9s} direct {1e6 * best['direct']:7.1f} us   direct, 10 ms {1e6 * best['delayed']:7.1f} us   "
+              f"wave, 10 ms {1e6 * best['wave']:7.1f} us   wave / direct {best['wave'] / best['direct']:.3f}   "
+              f"wave / delayed direct {best['wave'] / best['delayed']:.3f}")
+
+
 def part2():
     from orchestrator.sweep import run_sweep
     from orchestrator.sweep_spec import load_sweep
@@ -116,6 +149,7 @@ def main(argv=None):
     ap.add_argument("--long", type=int, default=3000)
     ap.add_argument("--skip-callgrind", action="store_true")
     ap.add_argument("--skip-sweep", action="store_true")
+    ap.add_argument("--timing", action="store_true", help="also the wall time per step (run under flock)")
     args = ap.parse_args(argv)
     from fmus.parameters import PlantParameters
     from orchestrator.build import build_fmus
@@ -127,6 +161,8 @@ def main(argv=None):
             print("valgrind is needed for part 1 (apt install valgrind)", file=sys.stderr)
             return 2
         part1(fmu_dir, args.short, args.long)
+    if args.timing:
+        part1_timing(fmu_dir)
     if not args.skip_sweep:
         part2()
     return 0

@@ -29,6 +29,8 @@ SYMBOLS = {"kg": {"kg": 1}, "m": {"m": 1}, "s": {"s": 1}, "rad": {"rad": 1}, "N"
 
 def parse_unit(name):
     """SI exponents of a unit name such as 'N.m.s/rad' or 'kg.m2/s' (an independent check of BaseUnit)."""
+    if name == "1":   # dimensionless (the actuator gains)
+        return {}
     out = {}
     num, _, den = name.partition("/")
     for part, sign in ((num, 1), (den, -1)):
