@@ -49,9 +49,11 @@ def _records(out):
         return {r["key"]: r for r in map(json.loads, f)}
 
 
-def _same(a, b, rel=1e-12):
+def _same(a, b, rel=1e-12, key=None):
     if isinstance(a, bool) or isinstance(b, bool) or a is None or b is None:
         return a == b
+    if key == "energy_residual":   # rounding noise (~1e-17 J): its last bits follow the energy monitor's block
+        return abs(a - b) <= 1e-15  # boundaries, which the master's wall-clock flushes move on a loaded machine
     if math.isinf(a) or math.isinf(b):
         return a == b
     return abs(a - b) <= rel * max(abs(a), abs(b), 1e-300)
@@ -94,7 +96,7 @@ def test_local_cluster_matches_one_by_one_runs(small, tmp_path):
         twin = monolithic(spec, params, None, spec.stop_time, spec.step_size)
         mine = cosim_metrics(read_results(os.path.join(run_out, "results.csv")), energy, "object", twin)
         for k in COMPARED:
-            assert _same(mine[k], rec[k]), (k, mine[k], rec[k])
+            assert _same(mine[k], rec[k], key=k), (k, mine[k], rec[k])
 
 
 def _free_port():
@@ -128,7 +130,7 @@ def test_external_scheduler_and_worker(small, tmp_path):
         for key, rec in remote.items():
             assert rec["worker"] != "local" and rec["status"] == "ok"
             for k in COMPARED:
-                assert _same(rec[k], local[key][k]), (k, rec[k], local[key][k])
+                assert _same(rec[k], local[key][k], key=k), (k, rec[k], local[key][k])
         with open(os.path.join(out, "sweep.json")) as f:
             assert json.load(f)["workers"] == 1
     finally:
