@@ -30,6 +30,7 @@ import math
 import numpy as np
 
 from .fmu import FmuCallError
+from .channels import ChannelLine, channel_bonds, wave_betas
 from .system import SystemSpec
 
 __all__ = ["AlgorithmError", "Coupling", "CouplingAlgorithm", "Jacobi", "GaussSeidel", "Implicit", "make_algorithm"]
@@ -63,7 +64,7 @@ class Coupling:
     watch : sequence of Port
     """
 
-    def __init__(self, spec: SystemSpec, units: dict, watch=(), rows: int = 2):
+    def __init__(self, spec: SystemSpec, units: dict, watch=(), rows: int = 2, step_size: float | None = None):
         self.spec = spec
         self.units = units
         names = list(units)
@@ -116,6 +117,12 @@ class Coupling:
         P = np.zeros((nu, ny))
         Rc = np.zeros((nu, ny))
         for b in spec.bonds:
+            if b.delay > 0.0:   # a channel (orchestrator.channels): the other side's value comes from the line
+                if b.kind == "wave":   # u~ = sqrt(2/beta) a* - y/beta at each end: the own output's share here
+                    beta_a, beta_b = wave_betas(b)
+                    P[self.uidx[b.a_in], self.oidx[b.a_out]] = -1.0 / beta_a
+                    P[self.uidx[b.b_in], self.oidx[b.b_out]] = -1.0 / beta_b
+                continue
             P[self.uidx[b.a_in], self.oidx[b.b_out]] = b.sign
             P[self.uidx[b.b_in], self.oidx[b.a_out]] = -b.sign
         self.bond_mask = np.zeros(nu, dtype=bool)
@@ -172,6 +179,10 @@ class Coupling:
         self.residual_terms = _row_terms(self._res_mats)
         #: why the compiled kernel cannot step this coupling (None: nothing known against it)
         self.kernel_unsupported = None
+        #: the delay lines of delayed and wave bonds (None without them), see orchestrator.channels
+        self.channels = ChannelLine(self, step_size or spec.step_size) if channel_bonds(spec) else None
+        if self.channels is not None:
+            self.kernel_unsupported = "delayed or wave bonds (their delay lines are stepped by the Python path)"
 
     # ---------------------------------------------------------------- values
     def sources_on_unknowns(self, t: float) -> np.ndarray:
@@ -215,16 +226,27 @@ class Coupling:
         terms = self.residual_terms
         if terms is not None:
             ru, c0, o0, c1, o1 = terms
-            return ((ru * U + c0 * Y0.take(o0)) + c1 * Y1.take(o1)) - self._sources(t)[2]
+            res = ((ru * U + c0 * Y0.take(o0)) + c1 * Y1.take(o1)) - self._sources(t)[2]
+            if self.channels is not None:
+                res -= self.channels.D
+            return res
         r = self.row_of(U, Y1)
         if r and Y0 is self.Yv[r - 1]:
-            return self._Rpair @ self._pairs[r] - self._sources(t)[2]
-        ru, a0, a1 = self._res_mats
-        return ru * U + a0 @ Y0 + a1 @ Y1 - self.rhs(t)
+            res = self._Rpair @ self._pairs[r] - self._sources(t)[2]
+        else:   # the same product on an assembled pair (the same rounding as the fused case, whatever the sizes)
+            nu = self.nu
+            pair = np.empty(2 * (nu + self.ny))
+            pair[:nu] = 0.0
+            pair[nu:nu + self.ny], pair[nu + self.ny:2 * nu + self.ny], pair[2 * nu + self.ny:] = Y0, U, Y1
+            res = self._Rpair @ pair - self.rhs(t)
+        if self.channels is not None:
+            res -= self.channels.D
+        return res
 
     def explicit_inputs(self, U, Y, t) -> np.ndarray:
         """Bond inputs from outputs Y (Jacobi prediction); constraint inputs kept from U."""
-        return np.where(self.bond_mask, self.P @ Y + self.sources_on_unknowns(t), U)
+        S = self.sources_on_unknowns(t) if self.channels is None else self.sources_on_unknowns(t) + self.channels.D
+        return np.where(self.bond_mask, self.P @ Y + S, U)
 
     def explicit_inputs_into(self, U, Y, t, out) -> None:
         """:meth:`explicit_inputs` written into ``out``: one product with W when U, Y are one step vector."""
@@ -234,6 +256,8 @@ class Coupling:
             return
         np.matmul(self.W, self.X[r], out=out)
         out += self._sources(t)[1]
+        if self.channels is not None:
+            out += self.channels.D
 
     def row_of(self, U, Y):
         """The row r when U, Y are the views of step vector X[r], else None."""
@@ -303,10 +327,14 @@ class CouplingAlgorithm:
         #: the compiled kernel taking the steps (orchestrator.kernel.BlockStepper), or None
         self.kernel = None
         self.stats = {"probes": 0, "corrections": 0, "jacobian_refreshes": 0, "rollbacks": 0}
+        if coupling.channels is not None:   # direct channels send what this algorithm's bonds would use
+            coupling.channels.configure(midpoint=self.name == "implicit")
 
     def initialize(self, t0: float) -> None:
         c = self.c
         self.Y = c.read_all(c.Yv[0])
+        if c.channels is not None:
+            c.channels.initialize(self.Y, c.sources_on_unknowns(t0))
         c.explicit_inputs_into(c.Uv[0], c.Yv[0], t0, c.Uv[1])
         c.Uv[0][:] = c.Uv[1]
         self.U, self._row = c.Uv[0], 0
@@ -359,6 +387,11 @@ class CouplingAlgorithm:
             Ut[:], Yt[:] = U, Y1
             U, Y1 = Ut, Yt
             r = self.c.row_of(U, Y1)
+        ch = self.c.channels
+        if ch is not None:   # the values this step sent into the delay lines, then what the next step receives
+            ch.record(U, Y0, Y1, self.c.sources_on_unknowns(t), self.c._pairs[r] if r and Y0 is self.c.Yv[r - 1]
+                      else None)
+            ch.prepare()
         self.U, self.Y, self._row = U, Y1, r
         self.c.Z = Y1
         return U, Y0, Y1
