@@ -316,9 +316,7 @@ def _axis(p, name, raw, dkeys, design_defaults):
             x = _number(p, w, v, f"{name} =", positive=True, allow_zero=False)
             if x is not None:
                 ok.append(x)
-        elif kind == "plant":
-            x = _number(p, w, v, f"{name} =")
-        elif kind == "unit" or name == "delay":
+        elif kind in ("plant", "unit") or name == "delay":
             x = _number(p, w, v, f"{name} =", positive=name == "delay")
             if x is not None:
                 ok.append(x)

@@ -19,3 +19,10 @@ DEFAULT_SEED = 0
 TAIL_RATIO_FLOOR = 0.5
 #: Allowed step-response horizons [s] (the figures are sampled every 0.05 s).
 HORIZON_RANGE = (1.0, 1.0e4)
+#: Synthesis of the controller: the paper's Q-conjugated LQG (Theorem 1) of the reduced model, the
+#: positive-real LQG whose passivity follows from the synthesis (``design.pr_lqg``), or the static
+#: collocated rate feedback (:mod:`fmus.controller.baselines`, realised as a pH lag).
+SYNTHESES = ("paper", "pr-lqg", "static")
+DEFAULT_SYNTHESIS = "paper"
+#: Storage scale alpha of ``design.pr_lqg`` (controller storage alpha*Pc, observer gain B Rt^-1 / alpha).
+DEFAULT_OBSERVER_SCALE = 0.03

@@ -80,7 +80,8 @@ __all__ = [
     "DEFAULT_OBSERVER_SCALE",
 ]
 
-from .defaults import (DEFAULT_ENERGY_WEIGHT, DEFAULT_HORIZON, DEFAULT_INPUT_WEIGHT,  # noqa: E402, F401
+from .defaults import (DEFAULT_OBSERVER_SCALE, DEFAULT_SYNTHESIS, SYNTHESES,  # noqa: E402, F401
+                       DEFAULT_ENERGY_WEIGHT, DEFAULT_HORIZON, DEFAULT_INPUT_WEIGHT,  # noqa: E402, F401
                        DEFAULT_ORDER, DEFAULT_PASSIVITY, DEFAULT_REDUCTION, DEFAULT_SEED, DEFAULT_STATE_WEIGHT,
                        DEFAULT_THETA_WEIGHT, HORIZON_RANGE, TAIL_RATIO_FLOOR)
 
@@ -325,13 +326,6 @@ def _controller_system(J, Rc, Q, F, m):
         return _RawController(J, Rc, Q, F)
 
 
-#: Synthesis of the controller: the paper's Q-conjugated LQG (Theorem 1) of the reduced model, the
-#: positive-real LQG whose passivity follows from the synthesis (:func:`pr_lqg`), or the static
-#: collocated rate feedback (:mod:`fmus.controller.baselines`, realised as a pH lag).
-SYNTHESES = ("paper", "pr-lqg", "static")
-DEFAULT_SYNTHESIS = "paper"
-#: Storage scale alpha of :func:`pr_lqg` (controller storage alpha*Pc, observer gain B Rt^-1 / alpha).
-DEFAULT_OBSERVER_SCALE = 0.03
 
 
 def pr_lqg(plant: PHSystem, state_weight, input_weight, observer_scale: float = DEFAULT_OBSERVER_SCALE) -> LQGDesign:
