@@ -1246,9 +1246,9 @@ static int state_valid(phInstance *inst, const char *f, const phState *s) {
         logMessage(inst, fmi2Error, "%s: the FMU state has an invalid phase (%d); state refused.", f, s->phase);
         return 0;
     }
-    if (!isfinite(s->time) || !isfinite(s->E_in) || !isfinite(s->E_diss) || !isfinite(s->H)) {
+    if (!isfinite(s->time) || !isfinite(s->E_in) || !isfinite(s->E_diss) || !isfinite(s->H) || !isfinite(s->E_ext)) {
         logMessage(inst, fmi2Error, "%s: the FMU state has a non-finite time or energy (time %g, H %g, E_in %g, "
-                   "E_diss %g); state refused.", f, s->time, s->H, s->E_in, s->E_diss);
+                   "E_diss %g, E_ext %g); state refused.", f, s->time, s->H, s->E_in, s->E_diss, s->E_ext);
         return 0;
     }
     for (i = 0; i < s->nvalues; i++) {

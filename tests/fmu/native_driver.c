@@ -119,7 +119,7 @@ int main(int argc, char **argv) {
         buf[sizeof(unsigned int) * 2 + sizeof(unsigned long) + 3] ^= 0x5a;
         {   /* tampered states: checked field by field (phase, finite time and values) before acceptance */
             const size_t phase_at = 2 * sizeof(unsigned int) + sizeof(unsigned long) + 48 + 32;
-            const size_t time_at = phase_at + 2 * sizeof(int), values_at = time_at + 4 * sizeof(double);
+            const size_t time_at = phase_at + 2 * sizeof(int), values_at = time_at + 5 * sizeof(double);   /* time, E_in, E_diss, H, E_ext */
             const double bad = strtod("nan", NULL);
             fmi2Byte *t2 = (fmi2Byte *)malloc(size);
             int phase = 3;   /* two phase bits at once: not a phase */
