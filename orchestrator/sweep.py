@@ -775,9 +775,9 @@ class _Progress:
 
 
 #: Types of the record fields (other fields: axis values, checked against the sweep's samples)
-_BOOL_FIELDS = {"stable", "stable_cosim", "stable_eigen", "controller_passive"}
+_BOOL_FIELDS = {"stable", "stable_cosim", "stable_eigen", "controller_passive", "cosim_decisive"}
 _STR_FIELDS = {"key", "design", "status", "error", "stable_by", "plant_fingerprint", "controller_plant_fingerprint",
-               "algorithm", "worker"}
+               "algorithm", "worker", "eig_method", "backend", "stepper"}
 _INT_FIELDS = {"index", "steps"}
 _STATUSES = ("ok", "failed", "error")
 

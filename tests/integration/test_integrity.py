@@ -137,7 +137,7 @@ def test_stale_complete_results_are_moved_aside(tmp_path, fmu_dir, scenario_path
 def test_full_disk_patched_writer(tmp_path, fmu_dir, scenario_path, monkeypatch, capsys):
     """Writes that need new space fail with ENOSPC after a budget; overwriting a file's own bytes still works."""
     real = lifecycle._write_all
-    budget = {"left": 460_000}   # enough for a first chunk of results.csv beside the energy history
+    budget = {"left": 330_000}   # a first chunk of results.csv and of the energy history fit, the second results chunk does not
 
     def write_all(fd, data):
         st = os.fstat(fd)

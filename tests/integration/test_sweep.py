@@ -362,4 +362,4 @@ def test_sweep_backend_default_and_bad_values(tmp_path, monkeypatch):
         parse_sweep(str(tmp_path / "e.toml"), bad)
     text = "\n".join(err.value.problems)
     assert "must be one of native, pythonfmu; got 'fortran'" in text and text.startswith("backend (line 5)")
-    assert "designs[1].backend (line" in text and "must be one of native, pythonfmu; got 'cobol'" in text
+    assert "designs[1].backend (line" in text and "must be one of pythonfmu, native; got 'cobol' (as build.backend)" in text
