@@ -45,12 +45,7 @@ def jacobi_run(h):
         run = os.path.join(tmp, "run")
         if not os.path.exists(os.path.join(run, "energy.json")):
             raise SystemExit(f"{' '.join(cmd)} failed: {r.stderr[-2000:]}")
-        with open(os.path.join(run, "energy.json")) as f:
-            e = json.load(f)
-        with open(os.path.join(run, "summary.json")) as f:
-            s = json.load(f)
-    return {"bond_energy": float(sum(e["bonds"].values())), "total_residual": float(e["total_residual"]),
-            "energy_scale": float(e["energy_scale"]), "status": e["status"], "summary": s}
+        return read_run(run)
 
 
 def main():

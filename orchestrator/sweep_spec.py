@@ -50,7 +50,6 @@ scenario) at once, each with its location, before anything runs.
 from __future__ import annotations
 
 import hashlib
-import inspect
 import itertools
 import json
 import os
