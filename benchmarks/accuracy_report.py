@@ -17,9 +17,11 @@ from fmus.beam.model import beam_model
 from fmus.parameters import PlantParameters
 from fmus.ph import MidpointStepper
 from fmus.plant import assemble_plant
-from orchestrator.master import resolve_fmus, run_system
-from orchestrator.scenario_run import monolithic_for_scenario, read_results
-from orchestrator.system import load_scenario
+from orchestrator.engine.units import resolve_fmus
+from orchestrator.engine.master import run_system
+from orchestrator.commands.reference import monolithic_for_scenario
+from orchestrator.store.csv import read_results
+from orchestrator.spec.scenario import load_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

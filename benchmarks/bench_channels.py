@@ -32,8 +32,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 #: one run of the closed loop (argv: fmu_dir case steps root), the actuator bonds set by the case
 _RUN = r"""
 import os, sys, tempfile
-from orchestrator.system import load_scenario
-from orchestrator.master import run_system
+from orchestrator.spec.scenario import load_scenario
+from orchestrator.engine.master import run_system
 fmu_dir, case, steps, root = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
 kind, alg = case.split(":")
 spec = load_scenario(os.path.join(root, "scenarios", "closed_loop_step.toml"))
@@ -45,7 +45,7 @@ for b in spec.bonds:
         b.impedance = imp[int(b.name[-1]) - 1] if kind == "wave" else None
 paths = {n: os.path.join(fmu_dir, u.fmu) for n, u in spec.units.items()}
 run_system(spec, tempfile.mkdtemp(), algorithm=alg, stop_time=steps * 0.01, step_size=0.01, progress=False,
-           paths=paths, watchdog=__import__("orchestrator.observers", fromlist=["x"]).WatchdogSettings("off"))
+           paths=paths, watchdog=__import__("orchestrator.spec.settings", fromlist=["x"]).WatchdogSettings("off"))
 """
 
 
@@ -54,7 +54,7 @@ def _impedance(fmu_dir):
     import zipfile
 
     from fmus.controller.model import controller_from_dict
-    from orchestrator.loop_prediction import matched_impedance
+    from orchestrator.engine.loop_prediction import matched_impedance
 
     with zipfile.ZipFile(os.path.join(fmu_dir, "Controller.fmu")) as z:
         c = controller_from_dict(json.loads(z.read("resources/build_info.json"))["controller"])[0]
@@ -85,9 +85,9 @@ def part1_timing(fmu_dir, steps=3000, repeats=5):
     """Wall time per macro step, the three bond kinds interleaved, best of ``repeats`` (run under flock)."""
     import json
 
-    from orchestrator.master import run_system
-    from orchestrator.observers import WatchdogSettings
-    from orchestrator.system import load_scenario
+    from orchestrator.engine.master import run_system
+    from orchestrator.spec.settings import WatchdogSettings
+    from orchestrator.spec.scenario import load_scenario
 
     imp = _impedance(fmu_dir)
     print(f"wall time per macro step (best of {repeats}, {steps} steps, run_system loop time), native units")
@@ -113,8 +113,8 @@ def part1_timing(fmu_dir, steps=3000, repeats=5):
 
 
 def part2():
-    from orchestrator.sweep import run_sweep
-    from orchestrator.sweep_spec import load_sweep
+    from orchestrator.commands.sweep import run_sweep
+    from orchestrator.spec.sweep import load_sweep
 
     sys.path.insert(0, os.path.join(ROOT, "tests", "integration"))
     from test_sweep_channels import quick_text
@@ -152,7 +152,7 @@ def main(argv=None):
     ap.add_argument("--timing", action="store_true", help="also the wall time per step (run under flock)")
     args = ap.parse_args(argv)
     from fmus.parameters import PlantParameters
-    from orchestrator.build import build_fmus
+    from fmus.packaging.build import build_fmus
 
     fmu_dir = os.path.join(ROOT, "build", "fmus-native")
     build_fmus(PlantParameters(), 4, fmu_dir, backend="native")

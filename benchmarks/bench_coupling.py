@@ -30,12 +30,14 @@ import time
 
 import numpy as np
 
-from orchestrator.master import resolve_fmus, run_system
-from orchestrator.observers import WatchdogSettings
-from orchestrator.scenario_run import monolithic_for_scenario, read_results
-from orchestrator.ssp import export_ssp, to_clamped
-from orchestrator.step_control import StepControlSettings
-from orchestrator.system import load_scenario
+from orchestrator.engine.units import resolve_fmus
+from orchestrator.engine.master import run_system
+from orchestrator.spec.settings import WatchdogSettings
+from orchestrator.commands.reference import monolithic_for_scenario
+from orchestrator.store.csv import read_results
+from orchestrator.interop.ssp import export_ssp, to_clamped
+from orchestrator.spec.settings import StepControlSettings
+from orchestrator.spec.scenario import load_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -55,7 +57,7 @@ def run_ours(spec, paths, tmp, label, algorithm, h, step_control=None):
 
 
 def run_libcosim(spec, paths, tmp, h, T):
-    from orchestrator.libcosim import ssp_samples
+    from orchestrator.interop.libcosim import ssp_samples
 
     ssp = export_ssp(spec, paths, os.path.join(tmp, f"cl_{h}.ssp"), step_size=h)
     every = max(1, int(round(0.01 / h)))

@@ -16,7 +16,7 @@ freeInstance. Printed per FMU:
 * ``objects``: growth of the number of objects the garbage collector tracks;
 * ``sys.path``: its length before and after.
 
-With ``--unit`` the cycles go through :class:`orchestrator.fmu.FmuUnit` (the
+With ``--unit`` the cycles go through :class:`orchestrator.engine.fmu.FmuUnit` (the
 master's wrapper: model description parsed and fmpy objects created per cycle).
 
 Run: flock /tmp/bench.lock python benchmarks/bench_fmu_memory.py [cycles] [--unit] > docs/fmu_cycles.txt
@@ -67,7 +67,7 @@ def child(path, cycles, use_unit):
     from fmpy.fmi2 import FMU2Slave
 
     if use_unit:
-        from orchestrator.fmu import FmuUnit
+        from orchestrator.engine.fmu import FmuUnit
 
         def cycle(i):
             u = FmuUnit(path, "unit")
@@ -78,7 +78,7 @@ def child(path, cycles, use_unit):
         md = read_model_description(path)
         fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(path, unzipdir=tempfile.mkdtemp(prefix="fmumem_")),
                         modelIdentifier=md.coSimulation.modelIdentifier, instanceName="unit")
-        from orchestrator.fmu import keep_pythonfmu_exit_safe
+        from orchestrator.engine.fmu import keep_pythonfmu_exit_safe
         keep_pythonfmu_exit_safe(fmu)
 
         def cycle(i):
@@ -109,7 +109,7 @@ def child(path, cycles, use_unit):
 
 def build(out):
     from fmus.parameters import PlantParameters
-    from orchestrator.build import build_fmus
+    from fmus.packaging.build import build_fmus
     from pythonfmu.builder import FmuBuilder
 
     paths = {f"{n} (pythonfmu)": p for n, (p, _) in build_fmus(PlantParameters(), 4, out).items()}
@@ -125,7 +125,7 @@ def build(out):
 def main(cycles, use_unit):
     with tempfile.TemporaryDirectory(prefix="bench_fmu_memory_") as out:
         paths = build(out)
-        via = "orchestrator.fmu.FmuUnit" if use_unit else "one fmpy FMU2Slave"
+        via = "orchestrator.engine.fmu.FmuUnit" if use_unit else "one fmpy FMU2Slave"
         print(f"instantiate/step/free cycles: {cycles} per FMU, each with one doStep, via {via}; fresh process per FMU")
         print(f"{'FMU':<32}{'cycle':>10}{'rss growth':>14}{'after trim':>14}{'per cycle':>12}{'gc objects':>12}  sys.path")
         worst = 0.0

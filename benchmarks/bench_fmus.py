@@ -15,9 +15,9 @@ import time
 import numpy as np
 
 from fmus.parameters import PlantParameters
-from orchestrator.build import build_fmus
-from orchestrator.fmu import FmuUnit
-from orchestrator.libcosim import LibcosimUnit
+from fmus.packaging.build import build_fmus
+from orchestrator.engine.fmu import FmuUnit
+from orchestrator.interop.libcosim import LibcosimUnit
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

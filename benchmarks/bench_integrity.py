@@ -85,7 +85,8 @@ def max_rss(scenario, stop, h, control, tmp, fmu_dir, tag):
 @contextlib.contextmanager
 def timed_machinery(acc):
     """Time every call of the integrity machinery into acc['s'] (and count the per-step stop checks)."""
-    from orchestrator import lifecycle, master
+    from orchestrator.engine import master
+    from orchestrator.store import run_folder
 
     saved = {}
 
@@ -103,7 +104,7 @@ def timed_machinery(acc):
         setattr(owner, name, timed)
 
     for name in ("check", "open", "update", "finish", "release"):
-        wrap(lifecycle.RunOutput, name)
+        wrap(run_folder.RunOutput, name)
     wrap(master, "stop_requested")
     real_deferred = master.deferred_signals
 
@@ -131,9 +132,10 @@ def timed_machinery(acc):
 @contextlib.contextmanager
 def bypassed():
     """The run without the machinery: plain folder, no lock, no status writes, no signal handling."""
-    from orchestrator import lifecycle, master
+    from orchestrator.engine import master
+    from orchestrator.store import run_folder
 
-    R = lifecycle.RunOutput
+    R = run_folder.RunOutput
     saved = {n: getattr(R, n) for n in ("check", "open", "update", "finish", "release")}
     R.check = lambda self: None
     R.open = lambda self, header: (os.makedirs(self.out, exist_ok=True), setattr(self, "header", dict(header)))
@@ -152,8 +154,9 @@ def bypassed():
 
 
 def overhead(tmp, fmu_dir, stop, repeat):
-    from orchestrator.master import resolve_fmus, run_system
-    from orchestrator.system import load_scenario
+    from orchestrator.engine.units import resolve_fmus
+    from orchestrator.engine.master import run_system
+    from orchestrator.spec.scenario import load_scenario
 
     spec = load_scenario(SCENARIO)
     paths = resolve_fmus(spec, fmu_dir)
@@ -173,7 +176,7 @@ def overhead(tmp, fmu_dir, stop, repeat):
 
 def memory(args, tmp):
     """The max-RSS table: (backend, control, h, short MiB, long MiB, rows short, rows long, energy.json bytes)."""
-    from orchestrator.build import build_fmus
+    from fmus.packaging.build import build_fmus
 
     rows = []
     for backend in args.backends:
@@ -244,7 +247,7 @@ def main():
     args = ap.parse_args()
     if args.child:
         return child(json.loads(args.child))
-    from orchestrator.build import build_fmus
+    from fmus.packaging.build import build_fmus
 
     tmp = tempfile.mkdtemp(prefix="bench_integrity_")
     try:

@@ -54,7 +54,7 @@ def scenario_copy(tmp, backend):
 
 def main_job(args, env):
     from fmus.parameters import PlantParameters
-    from orchestrator.build import build_fmus
+    from fmus.packaging.build import build_fmus
 
     dirs = {"native": os.path.join(ROOT, "build", "fmus-native"), "pythonfmu": os.path.join(ROOT, "build", "fmus")}
     for backend, d in dirs.items():

@@ -30,23 +30,25 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: One run of the scenario, its steps and observers chosen on the command line (argv: tree case steps).
 _RUN = r"""
 import os, sys, tempfile
-from orchestrator.system import load_scenario
-from orchestrator.ssp import to_clamped
+from orchestrator.spec.scenario import load_scenario
+from orchestrator.interop.ssp import to_clamped
 fmu_dir, case, steps = sys.argv[1], sys.argv[2], int(sys.argv[3])
 system, alg, part = case.split(":")
 spec = load_scenario(os.path.join(sys.argv[4], "scenarios", "closed_loop_step.toml"))
 spec = to_clamped(spec) if system == "clamped" else spec
 paths = {n: os.path.join(fmu_dir, u.fmu) for n, u in spec.units.items()}
 if part in ("run", "python"):
-    from orchestrator.master import run_system
+    from orchestrator.engine.master import run_system
     run_system(spec, tempfile.mkdtemp(), algorithm=alg, stop_time=steps * 0.01, step_size=0.01, progress=False,
                paths=paths, **({} if part == "run" else {"kernel": False}))
     sys.exit(0)
-from orchestrator.algorithms import Coupling, make_algorithm
-from orchestrator.fmu import FmuUnit
-from orchestrator.lifecycle import CsvWriter, TimeGrid
-from orchestrator.observers import HISTORY_COLUMNS, EnergyMonitor, Recorder, StepBuffer, WatchdogSettings
-from orchestrator.system import Port
+from orchestrator.engine.algorithms import Coupling, make_algorithm
+from orchestrator.engine.fmu import FmuUnit
+from orchestrator.store.csv import CsvWriter
+from orchestrator.spec.grid import TimeGrid
+from orchestrator.engine.observers import HISTORY_COLUMNS, EnergyMonitor, Recorder, StepBuffer
+from orchestrator.spec.settings import WatchdogSettings
+from orchestrator.spec.scenario import Port
 units = {n: FmuUnit(paths[n], n) for n in spec.units}
 for n, u in spec.units.items():
     units[n].initialize(0.0, u.parameters)
@@ -62,10 +64,10 @@ mon = EnergyMonitor(coupling, units, history=hist, watchdog=WatchdogSettings("st
 obs = {"algorithm": None, "buffer": [], "recorder": [rec], "monitor": [rec, mon]}[part]
 buf = StepBuffer(coupling, obs, block=500) if obs is not None else None
 try:
-    from orchestrator.kernel import attach_kernel
+    from orchestrator.engine.kernel import attach_kernel
     attach_kernel(a)                   # the compiled kernel's blocks, as run_system takes them
 except ImportError:                    # a revision without the kernel: its Python steps
-    from orchestrator.master import _fixed_steps
+    from orchestrator.engine.master import _fixed_steps
     for k, (h, t1, U, Y0, Y1, last) in enumerate(_fixed_steps(a, grid)):
         if buf is not None:
             buf.step_complete(k, t1, h, U, Y0, Y1, last)
@@ -152,7 +154,7 @@ def main(argv=None):
         print("--short must be > 0 and < --long", file=sys.stderr)
         return 2
     from fmus.parameters import PlantParameters
-    from orchestrator.build import build_fmus
+    from fmus.packaging.build import build_fmus
 
     fmu_dir = os.path.join(ROOT, "build", "fmus-native")
     build_fmus(PlantParameters(), 4, fmu_dir, backend="native")
@@ -184,8 +186,8 @@ def main(argv=None):
 
         why = ecos_missing()
         if why is None:
-            from orchestrator.ssp import export_ssp, to_clamped
-            from orchestrator.system import load_scenario
+            from orchestrator.interop.ssp import export_ssp, to_clamped
+            from orchestrator.spec.scenario import load_scenario
 
             clamped = to_clamped(load_scenario(os.path.join(ROOT, "scenarios", "closed_loop_step.toml")))
             ssp = export_ssp(clamped, {n: os.path.join(fmu_dir, u.fmu) for n, u in clamped.units.items()},

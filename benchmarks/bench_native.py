@@ -5,7 +5,7 @@ processes counts as little as possible):
 
 1. one Beam doStep with its I/O (set 7 inputs, step, get 10 outputs) at
    N = 10, 100, 1000, native and pythonfmu, through the lean ctypes loop the
-   master uses (:meth:`orchestrator.fmu.FmuUnit.exchange_step`) and through
+   master uses (:meth:`orchestrator.engine.fmu.FmuUnit.exchange_step`) and through
    fmpy's own wrappers (``FMU2Slave.setReal/doStep/getReal``); targets: native
    >= 50x faster than pythonfmu at N = 10, native N = 1000 <= 10x N = 10;
 2. the closed-loop scenario with native units, 10^4 macro steps of 0.01 s:
@@ -18,7 +18,7 @@ processes counts as little as possible):
    a child process, as it runs by default and with its worker threads confined
    to one CPU; ours also on one CPU); targets: jacobi <= 30 us per macro step,
    implicit <= 2x jacobi, our jacobi faster than libcosim and ecos (``run_system`` takes the compiled
-   block-stepping kernel, orchestrator/kernel.py);
+   block-stepping kernel, orchestrator/engine/kernel.py);
 3. the size of each FMU (target < 100 KB for the native ones).
 
 Times are CPU time of this process (``time.process_time``: libcosim's worker
@@ -37,11 +37,11 @@ import time
 import numpy as np
 
 from fmus.parameters import PlantParameters
-from orchestrator.build import build_fmus
-from orchestrator.fmu import FmuUnit
-from orchestrator.master import run_system
-from orchestrator.ssp import export_ssp, to_clamped
-from orchestrator.system import load_scenario
+from fmus.packaging.build import build_fmus
+from orchestrator.engine.fmu import FmuUnit
+from orchestrator.engine.master import run_system
+from orchestrator.interop.ssp import export_ssp, to_clamped
+from orchestrator.spec.scenario import load_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NAMES = ["Beam", "BeamClamped", "Object", "Controller"]
@@ -197,12 +197,12 @@ def closed_loop(args):
             per[alg, every] = cpu
             print(f"   ours {alg:9s} record every {every:3d} step(s): {cpu * 1e6:7.1f} us/step CPU "
                   f"(wall {dt * 1e6:6.1f} us; {calls:4.1f} FMI calls, wall {fmi * 1e6:5.1f} us inside them)")
-    from orchestrator import lifecycle
-    fast, lifecycle._orjson = lifecycle._orjson, None      # the reference formatter: repr of each number
+    from orchestrator.store import csv as csv_store
+    fast, csv_store._orjson = csv_store._orjson, None      # the reference formatter: repr of each number
     try:
         cpu_repr = ours(spec, "jacobi", 1)[0]
     finally:
-        lifecycle._orjson = fast
+        csv_store._orjson = fast
     print(f"   ours jacobi    record every   1 step(s), rows formatted by repr: {cpu_repr * 1e6:7.1f} us/step CPU; "
           f"recording every step costs {(per['jacobi', 1] - per['jacobi', 100]) * 1e6:.1f} us/step "
           f"({(cpu_repr - per['jacobi', 100]) * 1e6:.1f} us with repr)"
@@ -248,8 +248,8 @@ def closed_loop(args):
 def _bare(spec, paths, algorithm, steps, h, repeat):
     """(CPU s per step, wall s inside FMI calls per step, FMI calls per step) of the coupling algorithm alone:
     its ``step`` in a loop, no observer (what libcosim's figure without observers compares with), best of repeat."""
-    from orchestrator.algorithms import Coupling, make_algorithm
-    from orchestrator.observers import EnergyMonitor
+    from orchestrator.engine.algorithms import Coupling, make_algorithm
+    from orchestrator.engine.observers import EnergyMonitor
 
     best_ = None
     for _ in range(repeat):

@@ -18,10 +18,11 @@ import sys
 import tempfile
 import time
 
-from orchestrator.master import resolve_fmus, run_system
-from orchestrator.observers import WatchdogSettings
-from orchestrator.ssp import export_ssp, to_clamped
-from orchestrator.system import load_scenario
+from orchestrator.engine.units import resolve_fmus
+from orchestrator.engine.master import run_system
+from orchestrator.spec.settings import WatchdogSettings
+from orchestrator.interop.ssp import export_ssp, to_clamped
+from orchestrator.spec.scenario import load_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -30,8 +30,8 @@ sys.path.insert(0, ROOT)
 
 import numpy as np  # noqa: E402
 
-from orchestrator.sweep import _read_records, local_cluster, run_sweep  # noqa: E402
-from orchestrator.sweep_spec import parse_sweep  # noqa: E402
+from orchestrator.commands.sweep import _read_records, local_cluster, run_sweep  # noqa: E402
+from orchestrator.spec.sweep import parse_sweep  # noqa: E402
 
 BASE = os.path.join(ROOT, "scenarios", "closed_loop_step.toml")
 

@@ -321,8 +321,8 @@ def robustness_sections(Ns, plants, designs, docs_dir):
     from fmus.controller import baselines as BL
     from fmus.controller.design import DEFAULT_OBSERVER_SCALE
     from fmus.controller.margins import ModalPlant, loop_margins
-    from orchestrator.plots import plot_baselines
-    from orchestrator.reports import baseline_verdict
+    from orchestrator.results.plots import plot_baselines
+    from fmus.controller.report import baseline_verdict
 
     J = {"margins_default": {}, "baselines": None, "pr_lqg": {}, "kelvin_voigt": {}}
     out = []

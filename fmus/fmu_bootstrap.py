@@ -139,6 +139,6 @@ def call(slave, method: str, args: tuple):
 
 
 def _error_status():
-    from pythonfmu.enums import Fmi2Status
+    from pythonfmu.enums import Fmi2Status  # pythonfmu: present only in the FMU's own interpreter
 
     return Fmi2Status.error

@@ -354,7 +354,7 @@ def splu_checked(M, what: str = "matrix"):
     ValueError
         If no ordering gives an accurate solve.
     """
-    import scipy.sparse.linalg as spla
+    import scipy.sparse.linalg as spla  # scipy.sparse: only for the sparse eigensolver on large meshes
 
     M = sp.csc_matrix(M)
     M.sum_duplicates()

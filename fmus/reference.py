@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .controller.design import closed_loop
 from .ph import ExactStepper, MidpointStepper, PHSystem
 from .plant import Plant
 
@@ -48,7 +49,6 @@ class ReferenceResult:
 
 
 def _closed_loop_system(plant_sys: PHSystem, controller):
-    from .controller.design import closed_loop
     return closed_loop(plant_sys, controller)
 
 

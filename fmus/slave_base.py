@@ -13,7 +13,7 @@ What this class adds to :class:`pythonfmu.Fmi2Slave`:
   ``dependencies=""`` -- no direct feedthrough -- and ``InitialUnknowns``).
   The unit definitions with their SI ``BaseUnit`` exponents, the default
   experiment and the documentation are added by the builder
-  (``orchestrator.fmu_metadata.finalize_model_description``);
+  (``fmus.packaging.metadata.finalize_model_description``);
 * an FMI call-sequence state machine (instantiated -> initialization mode ->
   step mode -> terminated) and guards:
 
@@ -56,6 +56,7 @@ from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Intege
 from pythonfmu.default_experiment import DefaultExperiment
 from pythonfmu.enums import Fmi2Initial, Fmi2Status
 
+from .parameters import PARAMETER_INFO, PlantParameters
 from .ph import MidpointStepper
 
 __all__ = ["PortHamiltonianSlave", "read_build_info", "POWER_NOTE", "DEFAULT_EXPERIMENT"]
@@ -66,7 +67,7 @@ POWER_NOTE = "sign convention: power into the unit is positive"
 TIME_TOL = 1e-9
 
 #: start, stop, step of the shipped closed-loop scenario (scenarios/closed_loop_step.toml);
-#: the builder checks the scenario file against it (orchestrator.fmu_metadata).
+#: the builder checks the scenario file against it (fmus.packaging.metadata).
 DEFAULT_EXPERIMENT = (0.0, 100.0, 0.01)
 
 #: Below these input magnitudes and stored energy a step cannot overflow a double for the suite's matrices
@@ -171,8 +172,6 @@ class PortHamiltonianSlave(Fmi2Slave):
     def add_plant_parameters(self, names):
         """The plant parameters this FMU was built for (build info), its fingerprint as a constant,
         and the named physical parameters as FMI parameters with units and ranges."""
-        from .parameters import PARAMETER_INFO, PlantParameters
-
         p = PlantParameters.from_dict(self.build_info["parameters"]) if self.build_info else PlantParameters()
         self.built = p
         self.add_string_constant("plant_fingerprint", "fingerprint of the plant parameters this FMU was built for",
@@ -529,7 +528,7 @@ class PortHamiltonianSlave(Fmi2Slave):
         """pythonfmu's model description plus units and a ModelStructure without feedthrough.
 
         The builder completes it (unit definitions with base units, default experiment, log
-        categories) with ``orchestrator.fmu_metadata.finalize_model_description``.
+        categories) with ``fmus.packaging.metadata.finalize_model_description``.
         """
         root = super().to_xml(model_options)
         index = {}

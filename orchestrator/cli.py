@@ -29,16 +29,17 @@ non-finite number is ``null`` and its key path is listed in the object's
 from __future__ import annotations
 
 import argparse
+import atexit
 import errno
-import json
+import importlib
 import os
 import sys
 
-from fmus.parameters import PARAMETER_INFO, ParameterError, PlantParameters
-
-
-class CliError(ValueError):
-    """A command-line option is invalid (the message names it and its allowed range)."""
+import fmus.controller.defaults as D
+from fmus.controller.defaults import DEFAULT_INPUT_WEIGHT, DEFAULT_ORDER
+from fmus.parameters import PARAMETER_INFO, ParameterError
+from orchestrator.spec.defaults import DEFAULT_MAX_STEPS
+from orchestrator.store.signals import install_exit_signals, restore_signals, signal_name, signal_number
 
 
 def _add_plant_options(p: argparse.ArgumentParser) -> None:
@@ -51,39 +52,6 @@ def _add_plant_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--actuators", default=None, metavar="A:B,...",
                    help="distributed torque intervals in metres, e.g. 0:0.1,0.7:0.8,0.9:1 "
                         "(each 0 <= A < B <= L; default: the paper's three intervals scaled by L)")
-
-
-def _params(args, check_order: bool = False) -> PlantParameters:
-    """Plant parameters from --elements, --set and --actuators (and the --order range check)."""
-    if args.elements < 1:
-        raise CliError(f"--elements must be an integer >= 1; got {args.elements}")
-    _check_dense_size(args.elements)
-    params = PlantParameters.from_assignments(args.set, N=args.elements)
-    if getattr(args, "actuators", None):
-        try:
-            acts = tuple(tuple(float(v) for v in item.split(":")) for item in args.actuators.split(","))
-            if any(len(a) != 2 for a in acts):
-                raise ValueError
-        except ValueError:
-            raise CliError(f"--actuators must look like A:B,A:B (numbers in metres); got {args.actuators!r}") from None
-        params = params.with_updates(actuators=acts)
-    n = 4 * params.N
-    if check_order and not (1 <= args.order < n):
-        raise CliError(f"--order must be an integer with 1 <= order < {n} (the design-state dimension 4N); got {args.order}")
-    return params
-
-
-def _check_dense_size(N: int, option: str = "--elements") -> None:
-    """Refuse an N whose dense 4N x 4N matrices (model summary, design) cannot fit in this machine's memory."""
-    n = 4 * N
-    need = 10 * 8 * n * n          # about ten dense n x n float64 matrices live at once in a design
-    try:
-        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):  # pragma: no cover - not POSIX
-        return
-    if need > total:
-        raise CliError(f"{option} {N}: the dense {n} x {n} matrices need about {need / 2**30:.3g} GiB, more than "
-                       f"this machine's {total / 2**30:.3g} GiB; use fewer elements")
 
 
 def _positive(name):
@@ -122,133 +90,8 @@ def _in_range(name, lo, hi):
     return conv
 
 
-# ----------------------------------------------------------------- subcommands
-def cmd_model(args) -> int:
-    from .reports import format_model_summary, model_summary
-
-    s = model_summary(_params(args))
-    if args.json:
-        from .lifecycle import json_dumps
-        print(json_dumps(s))
-    else:
-        print(format_model_summary(s))
-    return 0
-
-
-def cmd_reference(args) -> int:
-    from .lifecycle import check_output_dir
-
-    check_output_dir(args.out, "--out")
-    if args.scenario:
-        from .scenario_run import reference_scenario
-        return reference_scenario(args)
-    from .reports import run_reference
-
-    from .lifecycle import TimeGrid
-
-    params = _params(args)
-    stop = args.stop_time if args.stop_time is not None else 100.0
-    h = args.step_size if args.step_size is not None else 0.01
-    check_reference_grid(stop, h)
-    info = run_reference(params, stop, h, args.out)
-    print(f"wrote {args.out}/reference.csv and {args.out}/reference.png ({info['steps']} steps; "
-          f"final angular position at b {info['theta_b_final']:.6f} rad; "
-          f"max midpoint energy-balance error {info['max_midpoint_balance_error']:.2e} J)")
-    return 0
-
-
-def check_reference_grid(stop: float, h: float, where: str = "") -> None:
-    """The monolithic reference's grid: at least one full step (h <= stop) and no absurd step count."""
-    from .lifecycle import TimeGrid
-
-    if h > stop:
-        raise CliError(f"--step-size {h:g} s is larger than the stop time {stop:g} s{where}: the reference takes "
-                       "whole steps of h; use a step <= the stop time")
-    TimeGrid(stop, h, limit_option=None)       # refuses absurd step counts with their number
-
-
-def _design_kwargs(args) -> dict:
-    """The design keywords of build_fmus / design_report from the command-line options."""
-    return {"state_weight": args.state_weight, "input_weight": args.input_weight,
-            "theta_weight": args.theta_weight, "energy_weight": args.energy_weight,
-            "passivity": args.passivity, "reduction": args.reduction, "synthesis": args.synthesis,
-            "observer_scale": args.observer_scale, "static_gain": args.static_gain}
-
-
-def cmd_design(args) -> int:
-    from .reports import design_report, format_design_report, write_design_outputs
-
-    params = _params(args, check_order=True)
-    if args.out:
-        from .lifecycle import check_output_dir
-        check_output_dir(args.out, "--out")
-    report, d, plant = design_report(params, args.order, horizon=args.horizon, seed=args.seed,
-                                     refine_factor=args.refine_factor, baselines=args.baselines, **_design_kwargs(args))
-    ok = report["passed"] or args.allow_failed_checks
-    if args.out:
-        write_design_outputs(args.out, report, d, plant, params, controller=ok)
-    if args.json:
-        from .lifecycle import json_dumps
-        print(json_dumps(report))
-    else:
-        print(format_design_report(report))
-        if args.out:
-            print(f"  wrote {args.out}/design.json{', controller.json' if ok else ' (no controller.json)'} and figures")
-    if report["failed_checks"]:
-        reason = "; ".join(report["failed_checks"])
-        if args.allow_failed_checks:
-            print(f"warning: design failed its checks (allowed by --allow-failed-checks): {reason}", file=sys.stderr)
-            return 0
-        print(f"error: design failed its checks: {reason} (override with --allow-failed-checks)", file=sys.stderr)
-        return 1
-    return 0
-
-
-def cmd_build(args) -> int:
-    from .build import build_fmus
-
-    from .lifecycle import check_output_dir
-
-    from .build import default_fmu_dir
-
-    params = _params(args, check_order=True)
-    args.out = args.out or default_fmu_dir(args.backend)
-    check_output_dir(args.out, "--out", create=True)
-    build_fmus(params, args.order, args.out, force=args.force, seed=args.seed,
-               allow_failed_checks=args.allow_failed_checks, log=print, backend=args.backend,
-               **_design_kwargs(args))
-    return 0
-
-
-def cmd_run(args) -> int:
-    from .scenario_run import run_scenario_cli
-    return run_scenario_cli(args)
-
-
-def cmd_compare(args) -> int:
-    from .scenario_run import compare_cli
-    return compare_cli(args)
-
-
-def cmd_sweep(args) -> int:
-    from .sweep import sweep_cli
-    return sweep_cli(args)
-
-
-def cmd_export_ssp(args) -> int:
-    from .lifecycle import check_output_file
-    from .ssp import export_ssp_cli
-
-    check_output_file(args.out, "--out")
-    return export_ssp_cli(args)
-
-
-# --------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
-    import fmus.controller.defaults as D
-    from fmus.controller.defaults import DEFAULT_INPUT_WEIGHT, DEFAULT_ORDER
 
-    from .defaults import DEFAULT_MAX_STEPS
 
     ap = argparse.ArgumentParser(prog=_prog(),
                                  description="Structure-preserving co-simulation and passive LQG control "
@@ -260,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(44 / 42 / 40 states for N = 10), spectrum and structure checks.")
     _add_plant_options(p)
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
-    p.set_defaults(func=cmd_model)
+    p.set_defaults(command_fn="design:cmd_model")
 
     p = sub.add_parser("reference", help="monolithic reference solution",
                        description="Without SCENARIO: the open-loop response to unit step torques, "
@@ -274,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step-size", type=_positive("--step-size"), default=None, metavar="h",
                    help="step size in s (> 0; default 0.01, or the scenario's)")
     p.add_argument("--out", default="results/reference", metavar="DIR", help="output folder (default results/reference)")
-    p.set_defaults(func=cmd_reference)
+    p.set_defaults(command_fn="reference:cmd_reference")
 
     def design_options(p):
         p.add_argument("--order", type=int, default=DEFAULT_ORDER, metavar="r",
@@ -333,7 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baselines", action="store_true",
                    help="also compute the comparison table (static rate feedback, LQGBT, pH-IRKA, pr-lqg, the "
                         "default) on the same plant and write baselines.png with --out (needs N <= 100)")
-    p.set_defaults(func=cmd_design)
+    p.set_defaults(command_fn="design:cmd_design")
 
     p = sub.add_parser("build", help="build the FMUs",
                        description="Write Beam.fmu, BeamClamped.fmu, Object.fmu and Controller.fmu (pythonfmu, or --backend native), "
@@ -347,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("pythonfmu", "native"), default="pythonfmu",
                    help="pythonfmu (reference; needs Python with numpy and scipy on the host) or native (compiled C, "
                         "libc/libm only; needs a C99 compiler to build); default pythonfmu")
-    p.set_defaults(func=cmd_build)
+    p.set_defaults(command_fn="build:cmd_build")
 
     p = sub.add_parser("run", help="co-simulate a scenario",
                        description="Couple the FMUs of a scenario with the fmpy master; writes DIR/results.csv "
@@ -394,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output-interval", type=_positive("--output-interval"), default=None, metavar="DT",
                    help="also write results_resampled.csv, linearly interpolated onto the grid 0, DT, 2 DT, ... "
                         "(for --step-control energy, whose results.csv is on the accepted steps)")
-    p.set_defaults(func=cmd_run)
+    p.set_defaults(command_fn="run:run_scenario_cli")
 
     p = sub.add_parser("compare", help="deviation table between two result folders",
                        description="Compare RUN_DIR/results.csv with REFERENCE_DIR/results.csv on their "
@@ -407,7 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="compare with REFERENCE_DIR/results_exact.csv (the exact monolithic solution written by "
                         "'reference SCENARIO') instead of results.csv")
     p.add_argument("--json", action="store_true", help="print the table as JSON")
-    p.set_defaults(func=cmd_compare)
+    p.set_defaults(command_fn="reference:compare_cli")
 
     p = sub.add_parser("export-ssp", help="export the scenario as an SSP archive",
                        description="Write the scenario's system as an SSP 1.0 archive with BeamClamped.fmu "
@@ -429,7 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verify", action="store_true",
                    help="run the exported system with fixed-step Jacobi coupling (what libcosim computes) under the "
                         "energy watchdog over the whole scenario; exit non-zero if it is not trustworthy")
-    p.set_defaults(func=cmd_export_ssp)
+    p.set_defaults(command_fn="export_ssp:export_ssp_cli")
 
     p = sub.add_parser("sweep", help="robustness sweep of the co-simulation on Dask",
                        description="Run every sample of a sweep file (a base scenario, plant axes of the true plant, "
@@ -450,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="worker processes of the local cluster (integer from 1 to the machine's bound: its cores, "
                         "and its available memory at 512 MiB per worker; default: that bound)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
-    p.set_defaults(func=cmd_sweep)
+    p.set_defaults(command_fn="sweep:sweep_cli")
     return ap
 
 
@@ -493,7 +336,6 @@ def console_main() -> None:
     process in thirty here ("corrupted double-linked list", SIGABRT, after
     every file had been written), which turned an honest exit code into 134.
     """
-    import atexit
 
     code = main()
     try:
@@ -528,7 +370,6 @@ def main(argv=None) -> int:
     """
     ap = build_parser()
     args = ap.parse_args(argv)
-    from .lifecycle import install_exit_signals, restore_signals, signal_name, signal_number
 
     saved = install_exit_signals()
     try:
@@ -541,15 +382,25 @@ def main(argv=None) -> int:
         restore_signals(saved)
 
 
+def _command(target: str):
+    """The function ``module:function`` of :mod:`orchestrator.commands` that runs a subcommand."""
+    module, function = target.split(":")
+    return getattr(importlib.import_module(f"orchestrator.commands.{module}"), function)
+
+
 def _dispatch(args) -> int:
     """Run the subcommand of ``args``; every exception a user can cause becomes one line and an exit code."""
+    # imported after parsing, so that --help and a bad option load neither numpy nor the layers
     import numpy as np
 
-    from .lifecycle import GridError, OutputBusy, OutputError, signal_name, signal_number
-    from .system import ScenarioError
+    from fmus.packaging.files import OutputError
+    from orchestrator.commands.options import CliError
+    from orchestrator.spec.grid import GridError
+    from orchestrator.spec.toml import ScenarioError
+    from orchestrator.store.files import OutputBusy
 
     try:
-        return int(args.func(args) or 0)
+        return int(_command(args.command_fn)(args) or 0)
     except KeyboardInterrupt as exc:
         n = signal_number(exc)
         print(f"\n{args.command}: interrupted ({signal_name(n)})", file=sys.stderr)

@@ -27,7 +27,7 @@ def plant(params):
 @pytest.fixture(scope="session")
 def fmu_dir(tmp_path_factory):
     """Beam.fmu, BeamClamped.fmu, Object.fmu, Controller.fmu for the default plant, built once."""
-    from orchestrator.build import build_fmus
+    from fmus.packaging.build import build_fmus
 
     out = tmp_path_factory.mktemp("fmus")
     build_fmus(PlantParameters(), 4, str(out))

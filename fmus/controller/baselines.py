@@ -38,7 +38,9 @@ import numpy as np
 import scipy.linalg as sla
 from scipy.optimize import minimize_scalar
 
+from ..metrics import comparison_metrics, response_metrics
 from ..ph import PHSystem
+from ..plant import assemble_plant
 from .margins import LTI, ModalPlant, as_lti, closed_loop_matrix, loop_margins, static_gain
 
 __all__ = ["quadratic_cost", "static_rate_feedback", "tune_static_gain", "static_feedback_realisation",
@@ -136,7 +138,7 @@ def lqgbt_controller(plant, order: int, theta_row, theta_weight: float, input_we
     dict (or list of dicts)
         ``controller`` (:class:`LTI`), ``reduced`` (LTI of the reduced plant), ``noise``.
     """
-    from pymor.models.iosys import LTIModel
+    from pymor.models.iosys import LTIModel  # pyMOR (about 1 s to import): only for the LQGBT baseline
     from pymor.reductors.bt import LQGBTReductor
 
     P = _plant_lti(plant)
@@ -171,9 +173,6 @@ def lqgbt_controller(plant, order: int, theta_row, theta_weight: float, input_we
 
 def closed_loop_step(plant, controller, theta_row, horizon: float = 100.0, dt: float = 0.05) -> dict:
     """Exact theta_b step response (unit step torques) of open and closed loop; :mod:`fmus.metrics` figures."""
-    from ..metrics import comparison_metrics, response_metrics
-    from types import SimpleNamespace
-
     P = _plant_lti(plant)
     K = as_lti(controller)
     nk, m = K.nstates, P.B.shape[1]
@@ -246,8 +245,6 @@ def refined_mesh(N: int, refine_factor: int = DEFAULT_REFINE_FACTOR):
 
 def modal_plant(params):
     """:class:`ModalPlant` of the design model of ``params`` (via the O(N) structured model)."""
-    from ..plant import assemble_plant
-
     return ModalPlant(assemble_plant(params).structured.dense())
 
 

@@ -80,10 +80,27 @@ __all__ = [
     "DEFAULT_OBSERVER_SCALE",
 ]
 
-from .defaults import (DEFAULT_OBSERVER_SCALE, DEFAULT_SYNTHESIS, SYNTHESES,  # noqa: E402, F401
-                       DEFAULT_ENERGY_WEIGHT, DEFAULT_HORIZON, DEFAULT_INPUT_WEIGHT,  # noqa: E402, F401
-                       DEFAULT_ORDER, DEFAULT_PASSIVITY, DEFAULT_REDUCTION, DEFAULT_SEED, DEFAULT_STATE_WEIGHT,
-                       DEFAULT_THETA_WEIGHT, HORIZON_RANGE, TAIL_RATIO_FLOOR)
+import time
+
+from ..metrics import comparison_metrics, response_metrics
+from ..plant import splu_checked
+from .baselines import STATIC_LAG_BANDWIDTH, static_feedback_realisation, tune_static_gain
+from .defaults import (  # noqa: E402, F401
+    DEFAULT_ENERGY_WEIGHT,  # noqa: E402, F401
+    DEFAULT_HORIZON,
+    DEFAULT_INPUT_WEIGHT,
+    DEFAULT_OBSERVER_SCALE,
+    DEFAULT_ORDER,
+    DEFAULT_PASSIVITY,
+    DEFAULT_REDUCTION,
+    DEFAULT_SEED,
+    DEFAULT_STATE_WEIGHT,
+    DEFAULT_SYNTHESIS,
+    DEFAULT_THETA_WEIGHT,
+    HORIZON_RANGE,
+    SYNTHESES,
+    TAIL_RATIO_FLOOR,
+)
 
 #: The weights of the design before issue 10 (Qt = I in design coordinates, Rt = 1e-3 I, passivity 'check').
 PREVIOUS_DEFAULT = {"theta_weight": 0.0, "energy_weight": 0.0, "state_weight": 1.0, "input_weight": 1e-3,
@@ -558,8 +575,6 @@ def step_response_metrics(plant_ol: PHSystem, system_cl, out_row_ol: np.ndarray,
     DesignError
         If a response is not finite (e.g. an unstable loop over a long horizon).
     """
-    from ..metrics import comparison_metrics, response_metrics
-
     m = plant_ol.ninputs
     u = np.ones(m) if u is None else np.asarray(u, dtype=float)
     steps = int(round(horizon / dt))
@@ -717,14 +732,14 @@ def phirka_reduction(plant: PHSystem, r: int, seed: int = DEFAULT_SEED, tol: flo
         ``iterations``, ``converged`` (final convergence criterion < tol), ``seed``.
     """
     try:
-        from pymor.core.logger import set_log_levels
+        from pymor.core.logger import set_log_levels  # pyMOR (about 1 s to import): only for the pH-IRKA reduction
         from pymor.models.iosys import PHLTIModel
         from pymor.reductors.ph.ph_irka import PHIRKAReductor
     except ImportError as exc:  # pragma: no cover
         raise DesignError("the 'phirka' reduction needs pyMOR: pip install pymor") from exc
     set_log_levels({"pymor": "ERROR"})
     if isinstance(plant, dict):                      # sparse eliminated model (large meshes)
-        import scipy.sparse as sps
+        import scipy.sparse as sps  # scipy.sparse: only for the sparse path on large meshes
         J, R, B, Qm = plant["J"], plant["R"], plant["B"], sps.diags(plant["Qd"]).tocsr()
         n, m = B.shape
         names = ()
@@ -783,7 +798,7 @@ def modal_projection(model, k: int = MODAL_EIGENVALUES):
     V : (n, k') ndarray
         ``x ~ V x_k``.
     """
-    import scipy.sparse.linalg as spla
+    import scipy.sparse.linalg as spla  # scipy.sparse: only for the sparse path on large meshes
 
     n = model.nstates
     k = int(min(k, n - 2))
@@ -839,7 +854,7 @@ class _StructuredClosedLoop:
         return solve
 
     def eigenvalues_near_zero(self, k):
-        import scipy.sparse.linalg as spla
+        import scipy.sparse.linalg as spla  # scipy.sparse: only for the sparse path on large meshes
 
         solve = self.solver(0.0)
         op = spla.LinearOperator((self.n, self.n), matvec=solve, dtype=float)
@@ -862,9 +877,7 @@ def _sparse_step_responses(plant, ctrl, row_elim, horizon, dt, u, substeps: int 
     :math:`O(h^2)` error (the slow, controlled modes are then accurate to :math:`O((\omega h)^4)`;
     docs/design_report.md compares it with the exact path at N = 100). One sparse LU per step size.
     """
-    import scipy.sparse as sps
-
-    from ..plant import splu_checked
+    import scipy.sparse as sps  # scipy.sparse: only for the sparse path on large meshes
 
     e = plant.eliminated_sparse
     Qd = sps.diags(e["Qd"])
@@ -1013,7 +1026,6 @@ def design_reduced_controller(plant, order: int = DEFAULT_ORDER, state_weight=DE
         ``checks`` says which claims hold (``passive``, ``stabilises_full_plant``,
         ``tail_ratio_floor``); ``failed_checks`` lists the reasons of those that do not.
     """
-    import time
 
     if passivity not in ("check", "enforce"):
         raise DesignError(f"passivity must be 'check' or 'enforce'; got {passivity!r}")
@@ -1072,8 +1084,6 @@ def design_reduced_controller(plant, order: int = DEFAULT_ORDER, state_weight=DE
     t0 = time.perf_counter()
     info = {}
     if static:
-        from .baselines import STATIC_LAG_BANDWIDTH, static_feedback_realisation, tune_static_gain
-
         wc = STATIC_LAG_BANDWIDTH if lag_bandwidth is None else lag_bandwidth
         row_s = st.theta_row @ Vm if large else plant.output_rows("restricted", ("theta_b",))[0]
         cost = None
@@ -1174,7 +1184,6 @@ def design_reduced_controller(plant, order: int = DEFAULT_ORDER, state_weight=DE
         Sc = ctrl.A + ctrl.B @ CX @ ctrl.C
         z = np.linalg.solve(Sc, ctrl.B @ (CX @ u))
         yc_inf = float(st.theta_row @ (X @ (ctrl.C @ z - u)))
-        from ..metrics import comparison_metrics, response_metrics
         if not (np.all(np.isfinite(yo)) and np.all(np.isfinite(yc))):
             raise DesignError("the step response of the closed loop is not finite (unstable or singular loop)")
         comp = comparison_metrics(t, yo, yc, yo_inf, yc_inf)

@@ -40,7 +40,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg as sla
 from scipy.optimize import brentq
 
 __all__ = ["LTI", "as_lti", "ModalPlant", "loop_margins", "closed_loop_matrix", "static_gain"]

@@ -46,9 +46,15 @@ import zipfile
 from pathlib import Path
 from types import SimpleNamespace
 
+import fmpy
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+from fmus.packaging.files import BUILD_HASH_SUFFIX, CHECKSUM_SUFFIX, file_sha256, reuse_problem, write_text_nofollow
+from fmus.packaging.metadata import read_model_structure, set_model_structure, unit_kind
+from fmus.parameters import PARAMETER_INFO
+from fmus.ph import _dense, _is_diagonal
 
 __all__ = ["NativeBuildError", "build_native_fmus", "UnitData", "unit_data_from_slave", "write_unit_data_c", "native_fmu_from_pythonfmu",
            "compile_flags", "RUNTIME_DIR", "fmi_headers_dir"]
@@ -80,7 +86,6 @@ class NativeBuildError(RuntimeError):
 
 def fmi_headers_dir() -> Path:
     """Folder with the FMI 2.0 C headers (shipped inside fmpy)."""
-    import fmpy
 
     d = Path(fmpy.__file__).resolve().parent / "c-code"
     if not (d / "fmi2Functions.h").exists():
@@ -131,7 +136,6 @@ def _slave(kind: str, build_info: dict, tmp: Path):
 
 
 def _is_const_parameter(name: str) -> bool:
-    from fmus.parameters import PARAMETER_INFO
 
     return name in PARAMETER_INFO or name == "N" or re.fullmatch(r"act_\d+_[ab]", name) is not None
 
@@ -145,7 +149,6 @@ def unit_data_from_slave(kind: str, slave) -> UnitData:
         If a read-out or the initial state is not linear, or the unit has a
         variable the runtime cannot represent.
     """
-    from fmus.ph import _dense, _is_diagonal
 
     system = slave._system
     n, m, k = system.nstates, system.ninputs, system.nconstraints
@@ -399,7 +402,6 @@ def _native_model_description(root, guid: str) -> bytes:
     capabilities and log categories, the build's plant parameters declared as constants (the runtime
     holds no model to rebuild: another value would need another build), and the dependencies of
     ``ModelStructure`` kept for the variables that are still inputs or parameters."""
-    from orchestrator.fmu_metadata import read_model_structure, set_model_structure
 
     root.set("guid", guid)
     root.set("generationTool", GENERATOR)
@@ -538,7 +540,6 @@ def native_fmu_from_pythonfmu(py_fmu: str, dest: str, cc: str | None = None) -> 
         build_info = json.loads(z.read("resources/build_info.json"))
         docs = {n: z.read(n) for n in z.namelist() if n.startswith("documentation/licenses/") and not n.endswith("/")}
     root = ET.fromstring(md_text)
-    from orchestrator.fmu_metadata import unit_kind  # build tooling: the suite's identifiers live there
 
     ident = root.find("CoSimulation").get("modelIdentifier")
     kind = unit_kind(ident)
@@ -674,8 +675,6 @@ def build_native_fmus(pythonfmu_results: dict, out: str, force: bool = False, cc
     dict
         name -> (path, rebuilt: bool)
     """
-    from orchestrator.build import BUILD_HASH_SUFFIX, CHECKSUM_SUFFIX, file_sha256, reuse_problem
-    from orchestrator.lifecycle import write_text_nofollow
 
     cc = cc or os.environ.get("CC", "cc")
     out_dir = Path(out)

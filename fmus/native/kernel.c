@@ -4,7 +4,7 @@
  * The master (Python, fmpy) loads, instantiates and initialises the units; this file only replaces
  * the per-step loop: it receives fmpy's loaded FMI functions and the instance handles once (a plan,
  * kp_plan) and then takes a block of macro steps per call, writing the held inputs U and the outputs
- * Y of every step into the master's ring of step vectors X = [U, Y] (orchestrator.algorithms.Coupling.X).
+ * Y of every step into the master's ring of step vectors X = [U, Y] (orchestrator.engine.algorithms.Coupling.X).
  *
  * Every formula is the one of orchestrator/algorithms.py, in the same order of floating-point
  * operations (compiled with -ffp-contract=off, so no fused multiply-add), so both paths give the
@@ -325,7 +325,7 @@ KP_EXPORT long kp_run(kp_plan *p, size_t row, size_t n, const double *t, double 
 
 /*
  * The recorder's rows as CSV text in repr's layout, from orjson's "[[a,b],[c,d]]" of a float array
- * (orchestrator.lifecycle._format_rows; its Python fix-ups are the reference): rows on lines, and the
+ * (orchestrator.store.csv._format_rows; its Python fix-ups are the reference): rows on lines, and the
  * three places where orjson's shortest round-trip digits are laid out differently from repr's --
  * 1e-5 <= |x| < 1e-4 in fixed notation (0.0000D... -> D....e-05), a one-digit negative exponent
  * (e-7 -> e-07) and a positive exponent without its sign (e16 -> e+16). One pass; `out` holds at least

@@ -25,6 +25,7 @@ import tempfile
 import threading
 from ctypes import POINTER, c_double, c_int, c_long, c_size_t, c_ubyte, c_uint, c_void_p
 from pathlib import Path
+import fmpy
 
 __all__ = ["KernelPlan", "KernelUnit", "load_kernel", "unavailable_reason", "KERNEL_SOURCE", "kernel_flags",
            "csv_rows_from_json", "JACOBI", "GAUSS_SEIDEL", "IMPLICIT", "DONE", "FMU_ERROR", "HANDBACK", "CALLS"]
@@ -78,7 +79,6 @@ def _cache_dir() -> Path:
 
 
 def _headers() -> Path:
-    import fmpy
 
     return Path(fmpy.__file__).resolve().parent / "c-code"
 

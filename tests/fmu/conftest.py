@@ -9,7 +9,7 @@ from fmus.parameters import PlantParameters
 
 def _build_native(tmp_path_factory, folder, params, names=None):
     """Native FMUs built from ``params`` into a new session folder (skips without a C compiler)."""
-    from orchestrator.build import build_fmus
+    from fmus.packaging.build import build_fmus
 
     cc = os.environ.get("CC", "cc")
     if shutil.which(cc) is None:

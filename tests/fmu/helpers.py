@@ -1,7 +1,7 @@
 """Helpers for driving one FMU through fmpy in tests."""
 import numpy as np
 
-from orchestrator.fmu import FmuUnit
+from orchestrator.engine.fmu import FmuUnit
 
 
 def open_unit(fmu_dir, name, parameters=None, instance=None):

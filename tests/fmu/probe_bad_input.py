@@ -7,7 +7,7 @@ import math
 import resource
 import sys
 
-from orchestrator.fmu import FmuUnit
+from orchestrator.engine.fmu import FmuUnit
 from probe_common import attempt  # the probes run as scripts from this folder
 
 

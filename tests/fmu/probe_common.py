@@ -1,5 +1,5 @@
 """What the subprocess probes (probe_bad_input.py, probe_guards.py) share: one call's outcome as JSON data."""
-from orchestrator.fmu import FmuCallError
+from orchestrator.engine.fmu import FmuCallError
 
 
 def attempt(fn):

@@ -8,7 +8,7 @@ import json
 import sys
 import tempfile
 
-from orchestrator.fmu import FmuUnit, keep_pythonfmu_exit_safe
+from orchestrator.engine.fmu import FmuUnit, keep_pythonfmu_exit_safe
 from probe_common import attempt  # the probes run as scripts from this folder
 
 
@@ -218,7 +218,7 @@ def categories(fmu_dir):
         except Exception:  # noqa: BLE001 - fmpy raises on discard; the status is in the log
             pass
     fmu.terminate()
-    fmu.fmi2FreeInstance(fmu.component)   # the library stays loaded (see orchestrator/fmu.py close)
+    fmu.fmi2FreeInstance(fmu.component)   # the library stays loaded (see orchestrator/engine/fmu.py close)
     return seen
 
 

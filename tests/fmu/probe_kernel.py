@@ -14,11 +14,11 @@ from dataclasses import replace
 import numpy as np
 
 from fmus.native.kernel import load_kernel, unavailable_reason
-from orchestrator.lifecycle import _format_rows
-from orchestrator.master import RunFailed, run_system
-from orchestrator.observers import WatchdogSettings
-from orchestrator.ssp import to_clamped
-from orchestrator.system import load_scenario
+from orchestrator.store.csv import _format_rows
+from orchestrator.engine.master import RunFailed, run_system
+from orchestrator.spec.settings import WatchdogSettings
+from orchestrator.interop.ssp import to_clamped
+from orchestrator.spec.scenario import load_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 

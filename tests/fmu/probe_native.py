@@ -99,7 +99,7 @@ def fmpy_cases(fmu_dir):
 
 
 def libcosim_cases(fmu_dir):
-    from orchestrator.libcosim import LibcosimUnit
+    from orchestrator.interop.libcosim import LibcosimUnit
 
     out = {}
     u = LibcosimUnit(f"{fmu_dir}/Beam.fmu", 0.01, "beam")

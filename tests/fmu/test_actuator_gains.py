@@ -7,7 +7,7 @@ the gains at run time, before initialisation) equals the pythonfmu one.
 import numpy as np
 import pytest
 
-from orchestrator.fmu import FmuCallError
+from orchestrator.engine.fmu import FmuCallError
 
 from .helpers import open_unit, run_random
 

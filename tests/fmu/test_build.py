@@ -6,7 +6,7 @@ import pytest
 
 from fmus.controller.model import ControllerFileError, controller_from_dict
 from fmus.parameters import PlantParameters
-from orchestrator.build import BuildError, build_fmus
+from fmus.packaging.build import BuildError, build_fmus
 from orchestrator.cli import main
 
 

@@ -91,7 +91,7 @@ def test_scenario_backend_is_never_overridden(tmp_path, capsys):
 
 
 def test_build_native_has_its_own_default_folder():
-    from orchestrator.build import default_fmu_dir
+    from fmus.packaging.build import default_fmu_dir
     from orchestrator.cli import build_parser
 
     args = build_parser().parse_args(["build", "--backend", "native"])

@@ -2,7 +2,7 @@
 
 Wave bonds with a 10 ms delay: the total balance (with the line's stored energy) closes and theta_b settles;
 direct bonds with the same delay on the N = 40 true plant (controller designed on N = 10): unstable by the
-eigenvalues of the co-simulated loop (orchestrator.loop_prediction), and the energy watchdog stops the run.
+eigenvalues of the co-simulated loop (orchestrator.engine.loop_prediction), and the energy watchdog stops the run.
 """
 import json
 import os
@@ -15,11 +15,11 @@ from fmus.controller.model import controller_from_dict
 from fmus.metrics import response_metrics
 from fmus.parameters import PlantParameters
 from fmus.plant import assemble_plant
-from orchestrator.lifecycle import read_csv
-from orchestrator.loop_prediction import loop_response, sampled_growth_rate
-from orchestrator.master import RunFailed, run_system
-from orchestrator.observers import WatchdogSettings
-from orchestrator.system import load_scenario
+from orchestrator.store.csv import read_csv
+from orchestrator.engine.loop_prediction import loop_response, sampled_growth_rate
+from orchestrator.engine.master import RunFailed, run_system
+from orchestrator.spec.settings import WatchdogSettings
+from orchestrator.spec.scenario import load_scenario
 
 from .conftest import _build_native
 

@@ -13,7 +13,7 @@ import sys
 import pytest
 
 from fmus.parameters import PlantParameters
-from orchestrator.build import build_fmus
+from fmus.packaging.build import build_fmus
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))

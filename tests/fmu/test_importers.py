@@ -25,8 +25,8 @@ import numpy as np
 import pytest
 from fmpy import extract, read_model_description
 
-from orchestrator.fmu import FmuUnit
-from orchestrator.fmu_metadata import changed, read_model_structure
+from orchestrator.engine.fmu import FmuUnit
+from fmus.packaging.metadata import changed, read_model_structure
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))

@@ -16,13 +16,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from orchestrator import master
-from orchestrator.fmu import FmuUnit
-from orchestrator.master import run_system
-from orchestrator.observers import WATCHDOG_BLOCK, WATCHDOG_QUIET_BLOCK, StepBuffer
-from orchestrator.ssp import to_clamped
-from orchestrator.step_control import StepControlSettings
-from orchestrator.system import load_scenario
+from orchestrator.engine import master
+from orchestrator.engine.fmu import FmuUnit
+from orchestrator.engine.master import run_system
+from orchestrator.engine.observers import WATCHDOG_BLOCK, WATCHDOG_QUIET_BLOCK, StepBuffer
+from orchestrator.interop.ssp import to_clamped
+from orchestrator.spec.settings import StepControlSettings
+from orchestrator.spec.scenario import load_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -183,7 +183,7 @@ def test_step_buffer_refuses_steps_out_of_row_order():
 
 def test_watchdog_blocks_are_short_first_and_after_a_violation(tmp_path, native_dir):
     """A quiet jacobi run books 500-step blocks after the first 50; once over the tolerance, 50-step blocks."""
-    from orchestrator.observers import EnergyMonitor
+    from orchestrator.engine.observers import EnergyMonitor
 
     seen = []
     orig = EnergyMonitor.block
@@ -196,7 +196,7 @@ def test_watchdog_blocks_are_short_first_and_after_a_violation(tmp_path, native_
     try:
         _run(_spec(), tmp_path / "quiet", native_dir, "jacobi", stop_time=12.0)
         quiet, seen[:] = list(seen), []
-        from orchestrator.observers import WatchdogSettings
+        from orchestrator.spec.settings import WatchdogSettings
 
         _run(_spec(), tmp_path / "tight", native_dir, "jacobi", stop_time=12.0,
              watchdog=WatchdogSettings("warn", tolerance=1e-9))
@@ -289,7 +289,7 @@ def test_an_fmu_error_inside_a_block_stops_at_the_same_step_with_the_same_messag
 
     spec = _spec()
     spec.sources = [replace(spec.sources[0], value=1e300, start=3.37)] + spec.sources[1:]   # overflows the beam
-    from orchestrator.observers import WatchdogSettings
+    from orchestrator.spec.settings import WatchdogSettings
 
     (ek, rk, mk), (ep, rp, mp) = _failing(tmp_path, native_dir, spec, algorithm, 10.0,
                                           watchdog=WatchdogSettings("off"))
@@ -301,7 +301,7 @@ def test_an_fmu_error_inside_a_block_stops_at_the_same_step_with_the_same_messag
 
 
 def test_a_watchdog_stop_ends_the_kernel_run_at_the_same_step_with_the_same_message(tmp_path, native_dir):
-    from orchestrator.observers import WatchdogSettings
+    from orchestrator.spec.settings import WatchdogSettings
 
     (ek, rk, mk), (ep, rp, mp) = _failing(tmp_path, native_dir, _spec(), "jacobi", 12.0,
                                           watchdog=WatchdogSettings("stop", tolerance=1e-7))

@@ -12,7 +12,7 @@ import zipfile
 import pytest
 
 from fmus.parameters import PlantParameters
-from orchestrator.build import build_fmus
+from fmus.packaging.build import build_fmus
 from orchestrator.cli import main
 
 from .test_guards import probe
@@ -165,7 +165,7 @@ def test_build_prints_a_line_per_fmu_with_the_reason(tmp_path, capsys):
 
 
 def test_finalize_refuses_unknown_units_and_disagreeing_descriptions(fmu_dir):
-    from orchestrator.fmu_metadata import MetadataError, finalize_model_description, unit_kind
+    from fmus.packaging.metadata import MetadataError, finalize_model_description, unit_kind
 
     with zipfile.ZipFile(f"{fmu_dir}/Object.fmu") as z:
         text = z.read("modelDescription.xml").decode()
@@ -184,7 +184,7 @@ def test_finalize_refuses_unknown_units_and_disagreeing_descriptions(fmu_dir):
 
 
 def test_an_fmu_from_an_older_build_is_rebuilt_not_trusted(tmp_path):
-    from orchestrator.build import build_inputs_digest, reuse_problem
+    from fmus.packaging.build import build_inputs_digest, reuse_problem
 
     out = tmp_path / "old"
     build_fmus(PlantParameters(), 4, str(out), names=["Object"])

@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 from fmpy.validation import validate_fmu
 
-from orchestrator.fmu import FmuCallError, FmuUnit
-from orchestrator.master import run_system
-from orchestrator.ssp import export_ssp, to_clamped
-from orchestrator.system import ScenarioError, load_scenario, parse_scenario
+from orchestrator.engine.fmu import FmuCallError, FmuUnit
+from orchestrator.engine.master import run_system
+from orchestrator.interop.ssp import export_ssp, to_clamped
+from orchestrator.spec.toml import ScenarioError
+from orchestrator.spec.scenario import load_scenario, parse_scenario
 
 from .helpers import open_unit, run_random
 
@@ -103,13 +104,13 @@ def _md(path):
 def test_native_model_description_is_the_pythonfmu_one(native_dir, reference_dir, name):
     nat, files = _md(f"{native_dir}/{name}.fmu")
     ref, _ = _md(f"{reference_dir}/{name}.fmu")
-    from orchestrator.fmu_metadata import MODEL_IDENTIFIERS
+    from fmus.packaging.metadata import MODEL_IDENTIFIERS
 
     assert nat.get("modelName") == ref.get("modelName") == MODEL_IDENTIFIERS[name]
     assert nat.get("guid") != ref.get("guid")
 
     from fmus.native.generate import _is_const_parameter
-    from orchestrator.fmu_metadata import read_model_structure
+    from fmus.packaging.metadata import read_model_structure
 
     def variables(root):
         return [(sv.get("name"), sv.get("valueReference"), child.tag, child.attrib)
@@ -238,7 +239,7 @@ def test_two_native_instances_are_independent(native_dir):
 
 
 def test_libcosim_runs_native_units_like_fmpy(native_dir):
-    from orchestrator.libcosim import LibcosimUnit
+    from orchestrator.interop.libcosim import LibcosimUnit
 
     lc = LibcosimUnit(f"{native_dir}/Object.fmu", 0.01, "object")
     fu = open_unit(native_dir, "Object", instance="object_fmpy")
@@ -293,7 +294,7 @@ def test_closed_loop_q2_native_equals_pythonfmu_full_horizon(tmp_path, native_di
 
 
 def test_libcosim_runs_the_exported_ssp_of_native_units(tmp_path, native_dir):
-    from orchestrator.libcosim import ssp_samples
+    from orchestrator.interop.libcosim import ssp_samples
 
     spec = to_clamped(load_scenario(SCENARIO))
     paths = {n: os.path.join(native_dir, u.fmu) for n, u in spec.units.items()}
@@ -329,7 +330,7 @@ def test_cli_build_backend_native(tmp_path):
 
 
 def test_scenario_with_native_backend_builds_and_runs_native_units(tmp_path):
-    from orchestrator.master import resolve_fmus
+    from orchestrator.engine.units import resolve_fmus
 
     spec = _native_spec(tmp_path, 0.5)
     paths = resolve_fmus(spec, str(tmp_path / "fmus"))

@@ -13,7 +13,7 @@ import zipfile
 
 import pytest
 
-from orchestrator.fmu_metadata import MODEL_IDENTIFIERS
+from fmus.packaging.metadata import MODEL_IDENTIFIERS
 
 from fmus.native.generate import fmi_headers_dir
 

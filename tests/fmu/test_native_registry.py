@@ -11,7 +11,7 @@ def test_native_double_free_and_calls_after_free(native_dir):
     from fmpy.fmi1 import FMICallException
     from fmpy.fmi2 import FMU2Slave
 
-    from orchestrator.fmu_check import safe_extract
+    from orchestrator.engine.fmu_check import safe_extract
 
     path = os.path.join(native_dir, "Object.fmu")
     md = read_model_description(path)
@@ -41,7 +41,7 @@ def test_native_tampered_states_refused(native_dir):
 
     from fmpy.fmi1 import FMICallException
 
-    from orchestrator.fmu import FmuUnit
+    from orchestrator.engine.fmu import FmuUnit
 
     u = FmuUnit(os.path.join(native_dir, "Object.fmu"), "obj")
     try:

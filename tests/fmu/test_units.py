@@ -16,7 +16,7 @@ from fmus.object.model import object_model
 from fmus.ph import MidpointStepper
 from fmus.parameters import PlantParameters
 
-from orchestrator.libcosim import LibcosimUnit
+from orchestrator.interop.libcosim import LibcosimUnit
 
 from .helpers import open_unit, run_random
 

@@ -10,9 +10,10 @@ import os
 import numpy as np
 import pytest
 
-from orchestrator.lifecycle import read_csv
-from orchestrator.master import RunFailed, run_system
-from orchestrator.system import ScenarioError, parse_scenario
+from orchestrator.store.csv import read_csv
+from orchestrator.engine.master import RunFailed, run_system
+from orchestrator.spec.toml import ScenarioError
+from orchestrator.spec.scenario import parse_scenario
 
 M, K, R = 1.0, 1.0, 0.05
 
@@ -147,7 +148,7 @@ def test_delayed_direct_bond_watchdog_stops_it(fmu_dir, tmp_path):
 
 
 def test_channel_problems_against_the_run(fmu_dir, tmp_path):
-    from orchestrator.step_control import StepControlSettings
+    from orchestrator.spec.settings import StepControlSettings
 
     spec = pair_scenario(fmu_dir, delay=0.05, kind="wave", impedance=1.0, algorithm="jacobi")
     with pytest.raises(ScenarioError, match=r"bonds\[1\] \(link\)\.delay must be a multiple of the step size 0\.03 s"):
@@ -160,7 +161,7 @@ def test_channel_problems_against_the_run(fmu_dir, tmp_path):
 def test_zero_delay_wave_bond_with_energy_step_control(fmu_dir, tmp_path):
     """delay 0: the wave bond is the direct bond, so it works with --step-control energy (the same steps; a short
     run: on this pair the controller takes about 1.6e4 steps per second, its bond power crossing zero)."""
-    from orchestrator.step_control import StepControlSettings
+    from orchestrator.spec.settings import StepControlSettings
 
     runs = {}
     for kind, imp in (("wave", 2.0), ("direct", None)):

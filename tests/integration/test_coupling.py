@@ -3,10 +3,11 @@ the paper's closed-loop claim, and libcosim on the exported SSP."""
 import numpy as np
 import pytest
 
-from orchestrator.master import run_system
-from orchestrator.scenario_run import monolithic_for_scenario, read_results
-from orchestrator.ssp import export_ssp, to_clamped
-from orchestrator.system import load_scenario
+from orchestrator.engine.master import run_system
+from orchestrator.commands.reference import monolithic_for_scenario
+from orchestrator.store.csv import read_results
+from orchestrator.interop.ssp import export_ssp, to_clamped
+from orchestrator.spec.scenario import load_scenario
 
 
 def run(spec, tmp_path, fmu_dir, tag, **kw):
@@ -28,7 +29,7 @@ def long_runs(tmp_path_factory, fmu_dir, scenario_path):
 def test_implicit_equals_monolithic_midpoint_closed_loop(long_runs, fmu_dir):
     res, data = long_runs["closed"]
     spec = long_runs["spec"]
-    from orchestrator.master import resolve_fmus
+    from orchestrator.engine.units import resolve_fmus
     ref = monolithic_for_scenario(spec, "midpoint", paths=resolve_fmus(spec, fmu_dir))
     q, qr = data["object.q_2"], ref["object.q_2"]
     assert len(q) == len(qr) == 10_001
@@ -70,7 +71,7 @@ def test_stiff_steel_strip_conserves_energy(tmp_path, scenario_path):
 
 
 def _errors(spec, tmp_path, fmu_dir, algorithm, steps, T=2.0):
-    from orchestrator.master import resolve_fmus
+    from orchestrator.engine.units import resolve_fmus
     paths = resolve_fmus(spec, fmu_dir)
     errs, resid = [], []
     for h in steps:
@@ -106,8 +107,8 @@ def test_gauss_seidel_is_first_order_and_keeps_the_clamp(tmp_path, fmu_dir, scen
 
 
 def test_libcosim_runs_exported_ssp_like_our_jacobi(tmp_path, fmu_dir, scenario_path):
-    from orchestrator.libcosim import ssp_samples
-    from orchestrator.master import resolve_fmus
+    from orchestrator.interop.libcosim import ssp_samples
+    from orchestrator.engine.units import resolve_fmus
 
     spec = to_clamped(load_scenario(scenario_path("closed_loop_step")))
     paths = resolve_fmus(spec, fmu_dir)

@@ -91,7 +91,7 @@ def test_planted_result_links_are_never_written_through(tmp_path, fmu_dir, scena
 
 def test_fmu_folder_checksum_link_is_not_followed(tmp_path):
     from fmus.parameters import PlantParameters
-    from orchestrator.build import build_fmus
+    from fmus.packaging.build import build_fmus
 
     d = tmp_path / "fmus"
     d.mkdir()
@@ -278,7 +278,7 @@ def _small_sweep(tmp_path):
 
 
 def test_scheduler_that_never_answers_fails_within_the_timeout(tmp_path, silent_listener, monkeypatch, capsys):
-    from orchestrator import sweep
+    from orchestrator.commands.sweep import cluster as sweep
 
     monkeypatch.setattr(sweep, "HANDSHAKE_TIMEOUT", 1.0)
     t0 = time.perf_counter()
@@ -297,7 +297,7 @@ def test_scheduler_that_is_an_http_server(tmp_path, capsys):
     th = threading.Thread(target=srv.serve_forever, daemon=True)
     th.start()
     try:
-        from orchestrator import sweep
+        from orchestrator.commands.sweep import cluster as sweep
 
         old, sweep.HANDSHAKE_TIMEOUT = sweep.HANDSHAKE_TIMEOUT, 1.0
         try:
@@ -329,7 +329,7 @@ def test_garbage_scheduler_file_and_refused_port(tmp_path, capsys):
 
 
 def test_workers_bounded_by_the_machine(tmp_path, capsys):
-    from orchestrator.sweep import max_workers
+    from orchestrator.commands.sweep import max_workers
 
     n, why = max_workers()
     assert 1 <= n <= (os.cpu_count() or 1) and "core" in why
@@ -340,7 +340,7 @@ def test_workers_bounded_by_the_machine(tmp_path, capsys):
 
 
 def test_sweep_axes_validated_like_the_scenario_keys(tmp_path):
-    from orchestrator.sweep_spec import SweepError, parse_sweep
+    from orchestrator.spec.sweep import SweepError, parse_sweep
 
     text = f"""
 name = "axes"
@@ -367,7 +367,7 @@ input_weight = [0.1, 0.0]
 
 
 def test_a_million_samples_refused_at_once(tmp_path):
-    from orchestrator.sweep_spec import MAX_SAMPLES, SweepError, parse_sweep
+    from orchestrator.spec.sweep import MAX_SAMPLES, SweepError, parse_sweep
 
     text = f"""
 scenario = "{CLOSED}"
@@ -384,8 +384,8 @@ m_o = {{ distribution = "uniform", low = 0.5, high = 2.0, relative = true }}
 
 
 def test_tampered_or_random_records_are_ignored_with_a_warning(tmp_path):
-    from orchestrator.sweep import _read_records
-    from orchestrator.sweep_spec import load_sweep
+    from orchestrator.commands.sweep import _read_records
+    from orchestrator.spec.sweep import load_sweep
 
     spec = load_sweep(_small_sweep(tmp_path))
     s0, s1 = spec.samples[0], spec.samples[1]
@@ -463,7 +463,7 @@ def test_corrupt_fmus_refused_before_the_folder_is_taken(tmp_path, fmu_dir, scen
 
 
 def test_partial_extraction_is_removed(tmp_path, fmu_dir, monkeypatch):
-    from orchestrator.fmu_check import FmuFileError, safe_extract
+    from orchestrator.engine.fmu_check import FmuFileError, safe_extract
 
     src = os.path.join(fmu_dir, "Beam.fmu")
     monkeypatch.setenv("TIMOSHENKO_COSIM_MAX_FMU_MB", "0.2")
@@ -539,7 +539,7 @@ def test_energy_figure_of_a_diverged_run(tmp_path, fmu_dir, scenario_path, capsy
 
 
 def test_json_safe_flags_every_non_finite_number():
-    from orchestrator.lifecycle import json_dumps, restore_nonfinite
+    from orchestrator.store.files import json_dumps, restore_nonfinite
 
     text = json_dumps({"a": float("inf"), "b": [1.0, float("nan")], "c": {"d": -np.inf}, "e": 1})
     d = json.loads(text, parse_constant=lambda c: pytest.fail(c))

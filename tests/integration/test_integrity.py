@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from orchestrator import lifecycle
+from fmus.packaging import files as disk
 from orchestrator.cli import main
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -136,7 +136,7 @@ def test_stale_complete_results_are_moved_aside(tmp_path, fmu_dir, scenario_path
 
 def test_full_disk_patched_writer(tmp_path, fmu_dir, scenario_path, monkeypatch, capsys):
     """Writes that need new space fail with ENOSPC after a budget; overwriting a file's own bytes still works."""
-    real = lifecycle._write_all
+    real = disk.write_all
     budget = {"left": 330_000}   # a first chunk of results.csv and of the energy history fit, the second results chunk does not
 
     def write_all(fd, data):
@@ -149,7 +149,7 @@ def test_full_disk_patched_writer(tmp_path, fmu_dir, scenario_path, monkeypatch,
         budget["left"] -= grow
         real(fd, data)
 
-    monkeypatch.setattr(lifecycle, "_write_all", write_all)
+    monkeypatch.setattr(disk, "write_all", write_all)
     out = tmp_path / "full"
     code = main(["run", scenario_path("closed_loop_step"), "--out", str(out), "--fmu-dir", fmu_dir, "--quiet",
                  "--stop-time", "100"])
@@ -273,8 +273,8 @@ def test_fmu_dir_with_other_fmus_is_not_overwritten(tmp_path, fmu_dir, scenario_
 
 
 def test_stop_time_not_a_multiple_of_the_step_ends_exactly_there(tmp_path, fmu_dir, scenario_path):
-    from orchestrator.master import run_system
-    from orchestrator.system import load_scenario
+    from orchestrator.engine.master import run_system
+    from orchestrator.spec.scenario import load_scenario
 
     out = tmp_path / "grid"
     res = run_system(load_scenario(scenario_path("closed_loop_step")), str(out), fmu_dir=fmu_dir, progress=False,
@@ -302,8 +302,9 @@ def test_absurd_step_counts_refused_before_the_run(tmp_path, fmu_dir, scenario_p
 
 
 def test_unit_parameters_checked_against_types_and_ranges_before_the_run(tmp_path, fmu_dir, scenario_path):
-    from orchestrator.master import run_system
-    from orchestrator.system import ScenarioError, load_scenario
+    from orchestrator.engine.master import run_system
+    from orchestrator.spec.toml import ScenarioError
+    from orchestrator.spec.scenario import load_scenario
 
     text = open(scenario_path("open_loop_step")).read()
     text = text.replace('[units.beam]\nfmu = "Beam.fmu"', '[units.beam]\nfmu = "Beam.fmu"\n[units.beam.parameters]\n'

@@ -6,8 +6,9 @@ import sys
 
 import pytest
 
-from orchestrator.master import RunFailed, run_system
-from orchestrator.system import ScenarioError, load_scenario, parse_scenario
+from orchestrator.engine.master import RunFailed, run_system
+from orchestrator.spec.toml import ScenarioError
+from orchestrator.spec.scenario import load_scenario, parse_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 

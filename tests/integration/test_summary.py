@@ -8,8 +8,9 @@ import sys
 import pytest
 
 from fmus.metrics import comparison_metrics, response_metrics
-from orchestrator.scenario_run import read_results
-from orchestrator.system import ScenarioError, parse_scenario
+from orchestrator.store.csv import read_results
+from orchestrator.spec.toml import ScenarioError
+from orchestrator.spec.scenario import parse_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -110,11 +111,11 @@ def _fake_run(folder, residual, scale=1.0):
 
 
 def test_summary_warns_when_the_energy_balance_does_not_close(tmp_path):
-    from orchestrator.summary import SummaryError, _warnings, summary_from_folders
+    from orchestrator.results.summary import SummaryError, summary_warnings, summary_from_folders
     _fake_run(tmp_path / "good", 1e-15)
     _fake_run(tmp_path / "leaky", 0.3)
-    assert _warnings(summary_from_folders(str(tmp_path / "good"))) == []
-    w = _warnings(summary_from_folders(str(tmp_path / "leaky"), info={"scenario": "leaky"}))
+    assert summary_warnings(summary_from_folders(str(tmp_path / "good"))) == []
+    w = summary_warnings(summary_from_folders(str(tmp_path / "leaky"), info={"scenario": "leaky"}))
     assert len(w) == 1 and "leaky" in w[0] and "does not close" in w[0]
     s = summary_from_folders(str(tmp_path / "good"))
     assert s["theta_b"]["settling_5"] is None        # a sine never settles: null, not inf
@@ -126,7 +127,7 @@ def test_runs_on_different_time_grids_are_compared_on_this_runs_times(tmp_path):
     """With step control the twin may take other steps: it is interpolated onto the run's times."""
     import numpy as np
 
-    from orchestrator.summary import SummaryError, summary_from_folders
+    from orchestrator.results.summary import SummaryError, summary_from_folders
     for name, n, amp in (("run", 201, 0.1), ("twin", 81, 1.0)):
         d = tmp_path / name
         d.mkdir()

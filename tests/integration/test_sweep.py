@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
-from orchestrator.sweep import SweepInterrupted, cosim_metrics, monolithic, run_sweep
-from orchestrator.sweep_spec import SweepError, load_sweep, parse_sweep
+from orchestrator.commands.sweep import SweepInterrupted, cosim_metrics, monolithic, run_sweep
+from orchestrator.spec.sweep import SweepError, load_sweep, parse_sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 BASE = os.path.join(ROOT, "scenarios", "closed_loop_step.toml")
@@ -45,7 +45,7 @@ def _write(path, text):
 
 
 def _records(out):
-    from orchestrator.lifecycle import restore_nonfinite
+    from orchestrator.store.files import restore_nonfinite
 
     with open(os.path.join(out, "records.jsonl")) as f:   # standard JSON: non-finite numbers flagged, restored
         return {r["key"]: r for r in (restore_nonfinite(json.loads(line)) for line in f)}
@@ -73,9 +73,9 @@ def small(tmp_path_factory):
 def test_local_cluster_matches_one_by_one_runs(small, tmp_path):
     """2 worker processes give the metrics of running each sample's scenario with `run`."""
     from orchestrator.cli import main
-    from orchestrator.scenario_run import read_results
+    from orchestrator.store.csv import read_results
     from fmus.parameters import PlantParameters
-    from orchestrator.system import load_scenario
+    from orchestrator.spec.scenario import load_scenario
 
     path, out, summary = small
     assert summary["complete"] and summary["done"] == 4 and summary["failed"] == 0
@@ -242,7 +242,7 @@ no_such_setting = 2.0
 
 
 def test_design_keys_follow_build_fmus_signature(monkeypatch):
-    import orchestrator.build as build
+    import fmus.packaging.build as build
 
     def fake(params=None, order=4, out="x", *, state_weight=1.0, input_weight=1e-3, passivity="check",
              theta_weight=1.0, allow_failed_checks=False, force=False, names=None):
@@ -347,7 +347,7 @@ def test_sweep_runs_the_units_of_the_backend_it_asks_for(tmp_path, capsys, backe
 
 
 def test_sweep_backend_default_and_bad_values(tmp_path, monkeypatch):
-    from orchestrator.sweep_spec import default_backend
+    from orchestrator.spec.sweep import default_backend
 
     monkeypatch.setenv("CC", "no-such-compiler-here")
     assert default_backend()[0] == "pythonfmu"

@@ -10,8 +10,8 @@ import tomllib
 
 import pytest
 
-from orchestrator.sweep import run_sweep, sample_scenario_text
-from orchestrator.sweep_spec import SweepError, load_sweep, parse_sweep
+from orchestrator.commands.sweep import run_sweep, sample_scenario_text
+from orchestrator.spec.sweep import SweepError, load_sweep, parse_sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SHIPPED = os.path.join(ROOT, "scenarios", "robustness_delay_gain.toml")

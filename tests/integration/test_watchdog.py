@@ -8,12 +8,16 @@ import sys
 import numpy as np
 import pytest
 
-from orchestrator.master import resolve_fmus, run_system
-from orchestrator.observers import WatchdogSettings
-from orchestrator.scenario_run import compare_results, monolithic_for_scenario, read_results
-from orchestrator.ssp import VERIFIED_FIXED_STEPS, export_ssp, fixed_step_for, to_clamped
-from orchestrator.step_control import StepControlSettings, read_step_history
-from orchestrator.system import ScenarioError, load_scenario, parse_scenario
+from orchestrator.engine.units import resolve_fmus
+from orchestrator.engine.master import run_system
+from orchestrator.spec.settings import WatchdogSettings
+from orchestrator.commands.reference import compare_results, monolithic_for_scenario
+from orchestrator.store.csv import read_results
+from orchestrator.interop.ssp import VERIFIED_FIXED_STEPS, export_ssp, fixed_step_for, to_clamped
+from orchestrator.spec.settings import StepControlSettings
+from orchestrator.engine.step_control import read_step_history
+from orchestrator.spec.toml import ScenarioError
+from orchestrator.spec.scenario import load_scenario, parse_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -177,7 +181,7 @@ JACOBI_TOL = 5e-3
 
 def test_libcosim_on_exported_ssp_agrees_with_monolithic_over_whole_run(tmp_path, fmu_dir, closed, exact):
     """libcosim's own fixed-step algorithm, at the step the SSP's default experiment carries, over 100 s."""
-    from orchestrator.libcosim import ssp_samples
+    from orchestrator.interop.libcosim import ssp_samples
 
     spec = to_clamped(closed)
     paths = resolve_fmus(spec, fmu_dir)

@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from orchestrator import lifecycle
-from orchestrator.lifecycle import _format_rows, _format_rows_repr
+from orchestrator.store import csv as csv_store
+from orchestrator.store.csv import _format_rows, _format_rows_repr
 
-pytestmark = pytest.mark.skipif(lifecycle._orjson is None, reason="orjson not installed (repr is used)")
+pytestmark = pytest.mark.skipif(csv_store._orjson is None, reason="orjson not installed (repr is used)")
 
 
 def _reference(a):
@@ -52,6 +52,6 @@ def test_compiled_and_python_layout_fixups_agree(monkeypatch):
     x = rng.standard_normal((3000, 7)) * 10.0 ** rng.integers(-9, 20, size=(3000, 7))
     x[::7, 0] = rng.uniform(1e-5, 1e-4, size=len(x[::7]))
     compiled = _format_rows(x)
-    monkeypatch.setattr(lifecycle, "_compiled_layout", lambda s: None)
+    monkeypatch.setattr(csv_store, "_compiled_layout", lambda s: None)
     assert compiled == _format_rows(x) == _reference(x)
     assert _format_rows(x[:1, :1]) == _reference(x[:1, :1])

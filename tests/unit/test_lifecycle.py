@@ -9,10 +9,15 @@ import sys
 import numpy as np
 import pytest
 
-from orchestrator import lifecycle
-from orchestrator.lifecycle import (CsvWriter, GridError, OutputBusy, OutputWriteError, RunOutput, TimeGrid,
-                                    clip_step, read_csv, read_csv_decimated)
-from orchestrator.system import ScenarioError, parse_scenario, toml_key_lines
+from fmus.packaging import files as disk
+from orchestrator.store import csv as csv_store
+from orchestrator.store import run_folder
+from orchestrator.store.csv import CsvWriter, read_csv, read_csv_decimated
+from orchestrator.spec.grid import GridError, TimeGrid, clip_step
+from orchestrator.store.files import OutputBusy, OutputWriteError
+from orchestrator.store.run_folder import RunOutput
+from orchestrator.spec.toml import ScenarioError, toml_key_lines
+from orchestrator.spec.scenario import parse_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -87,20 +92,20 @@ def test_csv_cut_back_to_the_last_complete_row_on_a_full_disk(tmp_path, monkeypa
     w = CsvWriter(str(p), ["time", "x"], chunk=3)
     for k in range(6):
         w.append([k, k * 0.5])
-    real = lifecycle._write_all
+    real = disk.write_all
 
     def full(fd, data):
         os.write(fd, data[:7])       # a partial row reaches the disk, then ENOSPC
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(lifecycle, "_write_all", full)
+    monkeypatch.setattr(disk, "write_all", full)
     w.append([6, 3.0])
     w.append([7, 3.5])
     with pytest.raises(OutputWriteError, match=r"cannot write .*a.csv: No space left on device; the file ends at its "
                                                r"last complete row \(t = 5 s\)"):
         w.append([8, 4.0])
     w.close()                        # closing a failed writer writes nothing more and does not raise
-    monkeypatch.setattr(lifecycle, "_write_all", real)
+    monkeypatch.setattr(disk, "write_all", real)
     assert p.read_text().splitlines()[-1] == "5.0,2.5" and p.read_text().endswith("\n")
 
 
@@ -121,7 +126,7 @@ def test_chunked_and_decimated_reading(tmp_path):
     w.close()
     full = read_csv(str(p), ["time", "y"])
     assert np.array_equal(full["y"], y)
-    chunks = [a for _, a in lifecycle.iter_csv(str(p), ["y"], block_bytes=1 << 14)]
+    chunks = [a for _, a in csv_store.iter_csv(str(p), ["y"], block_bytes=1 << 14)]
     assert len(chunks) > 10 and np.array_equal(np.concatenate(chunks)[:, 0], y)
     dec = read_csv_decimated(str(p), ["time", "y", "z"], max_points=4000)
     assert len(dec["time"]) <= 4400 and np.all(np.diff(dec["time"]) >= 0)
@@ -134,7 +139,7 @@ def test_status_file_running_then_final(tmp_path):
     ro = RunOutput(str(out))
     ro.open({"scenario": "s.toml", "stop_time": 1.0})
     raw = (out / "energy.json").read_bytes()
-    assert len(raw) == lifecycle.STATUS_RESERVE     # room for the final status on a full disk
+    assert len(raw) == run_folder.STATUS_RESERVE     # room for the final status on a full disk
     e = json.loads(raw)
     assert e["status"] == "running" and e["complete"] is False and e["pid"] == os.getpid()
     ro.update(t=0.5, steps_done=50)
@@ -155,7 +160,7 @@ def test_final_status_written_in_place_when_the_disk_is_full(tmp_path, monkeypat
     def no_new_files(path, obj, pad_to=0):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(lifecycle, "write_json_atomic", no_new_files)
+    monkeypatch.setattr(run_folder, "write_json_atomic", no_new_files)
     ro.finish({"complete": False, "status": "failed", "error": "cannot write results.csv", "stopped_at": 3.25,
                "bonds": {f"b{i}": 0.0 for i in range(500)}})
     e = json.loads((out / "energy.json").read_text())
@@ -283,7 +288,7 @@ def test_console_script_prints_its_own_name(tmp_path):
 
 
 def test_progress_plain_lines_when_not_a_terminal():
-    from orchestrator.master import Progress
+    from orchestrator.engine.master import Progress
 
     buf = io.StringIO()
     p = Progress(10.0, True, stream=buf, every=0.0)
@@ -297,7 +302,7 @@ def test_progress_plain_lines_when_not_a_terminal():
 
 
 def test_progress_bar_on_a_terminal():
-    from orchestrator.master import Progress
+    from orchestrator.engine.master import Progress
 
     class Tty(io.StringIO):
         def isatty(self):
@@ -314,7 +319,7 @@ def test_foreign_or_other_plant_fmus_are_conflicts(tmp_path):
     import zipfile
 
     from fmus.parameters import PlantParameters
-    from orchestrator.master import _fmu_conflicts
+    from orchestrator.engine.units import _fmu_conflicts
 
     design = {"order": 4, "state_weight": 1.0, "input_weight": 1e-3, "passivity": "check"}
     with zipfile.ZipFile(tmp_path / "Beam.fmu", "w") as z:
@@ -342,7 +347,7 @@ def test_status_update_on_a_full_disk_is_a_write_error(tmp_path, monkeypatch):
     def full(path, obj, pad_to=0):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(lifecycle, "write_json_atomic", full)
+    monkeypatch.setattr(run_folder, "write_json_atomic", full)
     with pytest.raises(OutputWriteError, match="cannot write .*energy.json: No space left on device"):
         ro.update(t=1.0)
     ro.release()

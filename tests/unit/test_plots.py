@@ -1,7 +1,7 @@
 """Run and reference figures: every overlaid curve stays visible."""
 import numpy as np
 
-from orchestrator import plots
+from orchestrator.results import plots
 
 
 def _capture(monkeypatch):

@@ -6,8 +6,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from orchestrator.sweep import sample_scenario_text, stability_verdict
-from orchestrator.sweep_spec import load_sweep
+from orchestrator.commands.sweep import sample_scenario_text, stability_verdict
+from orchestrator.spec.sweep import load_sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 

@@ -1,8 +1,8 @@
 """A sweep worker keeps a bounded number of true-plant FMU folders (disk stays bounded in Monte Carlo sweeps)."""
 import os
 
-from orchestrator import fmu as fmu_mod
-from orchestrator import sweep
+from orchestrator.engine import fmu as fmu_mod
+from orchestrator.commands.sweep import worker as sweep
 
 
 def test_forget_plants_keeps_recent_and_first_binary(tmp_path, monkeypatch):
