@@ -221,6 +221,9 @@ def _read_energy(out):
 def run_twin(spec, twin_file: str, out: str, args):
     """Run the twin scenario of ``spec`` into ``out/<twin name>`` with the main run's settings.
 
+    The same algorithm, step size, stop time, ``--max-steps``, energy watchdog and step control as the
+    run (its scenario's, overridden by the command line), so that the two runs are compared on equal terms.
+
     Returns
     -------
     (SystemSpec, str)
@@ -241,8 +244,10 @@ def run_twin(spec, twin_file: str, out: str, args):
     stop = getattr(args, "stop_time", None) or spec.stop_time
     print(f"{spec.name}: running its twin {twin.name} ({os.path.basename(twin_file)}) into {folder}",
           file=sys.stderr)
+    watchdog, step_control = _control_options(spec, args)     # the run's own: its scenario's and the options
     run_system(twin, folder, fmu_dir=getattr(args, "fmu_dir", None), algorithm=algorithm, step_size=h,
-               stop_time=stop, progress=not getattr(args, "quiet", False))
+               stop_time=stop, progress=not getattr(args, "quiet", False), watchdog=watchdog,
+               step_control=step_control, max_steps=getattr(args, "max_steps", DEFAULT_MAX_STEPS))
     return twin, folder
 
 

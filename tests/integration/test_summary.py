@@ -100,6 +100,22 @@ def test_failing_twin_exits_nonzero_and_keeps_both_runs(tmp_path, fmu_dir, scena
     assert "comparison" not in s and "EI" in s["compare_with_error"]
 
 
+def test_the_twin_runs_with_the_runs_step_control_and_watchdog(tmp_path, fmu_dir, scenario_path):
+    """--step-control energy and --watchdog warn reach the twin too: it is compared on equal terms (the twin of a
+    long energy-controlled jacobi run was once stopped by the default watchdog at fixed steps, exit 1)."""
+    out = tmp_path / "o"
+    r = subprocess.run([sys.executable, "-m", "orchestrator", "run", scenario_path("closed_loop_step"), "--out",
+                        str(out), "--stop-time", "0.5", "--algorithm", "jacobi", "--step-control", "energy",
+                        "--watchdog", "warn", "--energy-tolerance", "0.05", "--max-steps", "100000", "--fmu-dir",
+                        fmu_dir, "--quiet"], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    run, twin = (json.loads((d / "energy.json").read_text()) for d in (out, out / "open_loop_step"))
+    for e in (run, twin):
+        assert e["status"] == "complete" and e["algorithm"] == "jacobi"
+        assert e["watchdog"]["policy"] == "warn" and e["watchdog"]["tolerance"] == 0.05
+        assert e["step_control"]["accepted"] > 0 and e["step_size"] is None
+
+
 def _fake_run(folder, residual, scale=1.0):
     import numpy as np
     folder.mkdir()
