@@ -12,6 +12,11 @@ import json
 import math
 from dataclasses import dataclass, field, replace
 
+#: start, stop, step of the shipped closed-loop scenario (scenarios/closed_loop_step.toml);
+#: the builder checks the scenario file against it (fmus.packaging.metadata). Here, not in
+#: fmus.slave_base, so that the metadata (read on every run) loads neither pythonfmu nor scipy.
+DEFAULT_EXPERIMENT = (0.0, 100.0, 0.01)
+
 __all__ = ["ParameterError", "PlantParameters", "PARAMETER_INFO", "DEFAULT_ACTUATORS"]
 
 #: Default actuator intervals as fractions of L (paper section 4).

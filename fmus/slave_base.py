@@ -56,7 +56,7 @@ from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Intege
 from pythonfmu.default_experiment import DefaultExperiment
 from pythonfmu.enums import Fmi2Initial, Fmi2Status
 
-from .parameters import PARAMETER_INFO, PlantParameters
+from .parameters import DEFAULT_EXPERIMENT, PARAMETER_INFO, PlantParameters
 from .ph import MidpointStepper
 
 __all__ = ["PortHamiltonianSlave", "read_build_info", "POWER_NOTE", "DEFAULT_EXPERIMENT"]
@@ -66,9 +66,6 @@ POWER_NOTE = "sign convention: power into the unit is positive"
 #: Relative tolerance for "the step starts at the unit's current time".
 TIME_TOL = 1e-9
 
-#: start, stop, step of the shipped closed-loop scenario (scenarios/closed_loop_step.toml);
-#: the builder checks the scenario file against it (fmus.packaging.metadata).
-DEFAULT_EXPERIMENT = (0.0, 100.0, 0.01)
 
 #: Below these input magnitudes and stored energy a step cannot overflow a double for the suite's matrices
 #: (norms far below 1e50), so numpy's floating-point error state is left alone on the fast path.

@@ -31,6 +31,7 @@ have one source. The C code contains no model of its own.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import html
 import importlib
@@ -48,13 +49,10 @@ from types import SimpleNamespace
 
 import fmpy
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from fmus.packaging.files import BUILD_HASH_SUFFIX, CHECKSUM_SUFFIX, file_sha256, reuse_problem, write_text_nofollow
 from fmus.packaging.metadata import read_model_structure, set_model_structure, unit_kind
 from fmus.parameters import PARAMETER_INFO
-from fmus.ph import _dense, _is_diagonal
 
 __all__ = ["NativeBuildError", "build_native_fmus", "UnitData", "unit_data_from_slave", "write_unit_data_c", "native_fmu_from_pythonfmu",
            "compile_flags", "RUNTIME_DIR", "fmi_headers_dir"]
@@ -104,6 +102,7 @@ class UnitData(SimpleNamespace):
 
 
 def _coo(M) -> sp.coo_matrix:
+    import scipy.sparse as sp  # scipy (0.2 s to import): only when a unit is generated, not for the digest of a run
     A = sp.coo_matrix(M, dtype=float)
     A.sum_duplicates()
     A.eliminate_zeros()
@@ -112,6 +111,7 @@ def _coo(M) -> sp.coo_matrix:
 
 
 def _bandwidth(A) -> tuple:
+    import scipy.sparse as sp  # scipy: only when a unit is generated
     A = sp.coo_matrix(A)
     if A.nnz == 0:
         return 0, 0
@@ -149,6 +149,11 @@ def unit_data_from_slave(kind: str, slave) -> UnitData:
         If a read-out or the initial state is not linear, or the unit has a
         variable the runtime cannot represent.
     """
+    # scipy and the Python stepper's helpers: only when a unit is generated (a run only checks the digest)
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    from fmus.ph import _dense, _is_diagonal
 
     system = slave._system
     n, m, k = system.nstates, system.ninputs, system.nconstraints
@@ -640,6 +645,15 @@ def _runtime_object(cc: str, src: Path, kind: str) -> str | None:
     return str(obj)
 
 
+@functools.lru_cache(maxsize=None)
+def _compiler_version(cc: str) -> bytes:
+    """``cc --version`` (one child process per compiler and process, not one per FMU)."""
+    try:
+        return subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.encode()
+    except OSError:
+        return b""
+
+
 def _native_digest(py_fmu: str, cc: str) -> str:
     """Content hash of everything a native FMU is made from (rebuild when it changes)."""
     h = hashlib.sha256(b"backend=native\n")
@@ -654,10 +668,7 @@ def _native_digest(py_fmu: str, cc: str) -> str:
         h.update((RUNTIME_DIR / f).read_bytes())
     for f in FMI_HEADERS:
         h.update((fmi_headers_dir() / f).read_bytes())
-    try:
-        h.update(subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.encode())
-    except OSError:
-        pass
+    h.update(_compiler_version(cc))
     return h.hexdigest()
 
 

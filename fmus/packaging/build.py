@@ -45,7 +45,6 @@ from pathlib import Path
 from xml.etree import ElementTree as ET
 
 import fmus
-from fmus.controller.model import controller_to_dict
 from fmus.packaging import metadata as fmu_metadata
 from fmus.packaging.files import BUILD_HASH_SUFFIX, CHECKSUM_SUFFIX, file_sha256, reuse_problem, write_text_nofollow
 from fmus.packaging.metadata import (MODEL_IDENTIFIERS, MetadataError, documentation_html, finalize_model_description,
@@ -123,6 +122,7 @@ def _design_controller(params, order, state_weight, input_weight, passivity, the
                        observer_scale=0.03, static_gain=None):
     """Design the controller for ``params``; refuse (BuildError) one that fails its checks unless allowed."""
     # the controller design (scipy.optimize, the baselines: 0.2 s to import) only when a controller is built
+    from fmus.controller.model import controller_to_dict
     from fmus.controller.report import controller_info, design_report
 
 

@@ -33,8 +33,7 @@ from xml.etree import ElementTree as ET
 import numpy as np
 
 import fmus
-from fmus.parameters import PARAMETER_INFO
-from fmus.slave_base import DEFAULT_EXPERIMENT
+from fmus.parameters import DEFAULT_EXPERIMENT, PARAMETER_INFO
 
 __all__ = ["MetadataError", "SI_UNITS", "LOG_CATEGORIES", "MODEL_IDENTIFIERS", "default_experiment",
            "finalize_model_description", "documentation_html", "license_text", "unit_in_description", "unit_kind",

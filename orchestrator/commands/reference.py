@@ -23,13 +23,6 @@ from orchestrator.store.csv import read_results, write_csv_columns
 from orchestrator.store.files import check_input_dir, check_output_dir, json_dumps, sanitize_name
 
 
-def resample(results: dict, dt: float) -> dict:
-    """Columns of a variable-step results.csv linearly interpolated onto 0, dt, 2 dt, ... (up to the last time)."""
-    t = results["time"]
-    grid = np.arange(0.0, t[-1] + 1e-9 * dt, dt)
-    return {k: (grid if k == "time" else np.interp(grid, t, v)) for k, v in results.items()}
-
-
 # -------------------------------------------------------------------- reference
 def monolithic_for_scenario(spec, method: str, stop_time=None, step_size=None, paths=None):
     """The monolithic solution of a scenario built from the suite's units.

@@ -13,7 +13,6 @@ import sys
 
 from fmus.metrics import MetricsError
 from fmus.packaging.files import write_text_nofollow
-from orchestrator.commands.reference import resample
 from orchestrator.engine.master import RunFailed, RunInterrupted, run_system
 from orchestrator.results.plots import plot_energy, plot_series, plot_step_size
 from orchestrator.results.summary import SummaryError, print_summary, summary_from_folders, summary_warnings, write_fig4
@@ -21,7 +20,7 @@ from orchestrator.spec.defaults import DEFAULT_MAX_STEPS
 from orchestrator.spec.scenario import load_scenario
 from orchestrator.spec.settings import twin_path
 from orchestrator.spec.toml import ScenarioError
-from orchestrator.store.csv import read_csv_decimated, read_results, write_csv_columns
+from orchestrator.store.csv import read_csv_decimated, read_results, resample, write_csv_columns
 from orchestrator.store.files import json_dumps, sanitize_name
 from orchestrator.store.run_folder import RunOutput
 from orchestrator.store.signals import deferred_signals, signal_name, stop_requested

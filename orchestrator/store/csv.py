@@ -317,3 +317,10 @@ def read_results(path: str, columns=None) -> dict:
     complete row and is left out.
     """
     return read_csv(path, columns)
+
+
+def resample(results: dict, dt: float) -> dict:
+    """Columns of a variable-step results.csv linearly interpolated onto 0, dt, 2 dt, ... (up to the last time)."""
+    t = results["time"]
+    grid = np.arange(0.0, t[-1] + 1e-9 * dt, dt)
+    return {k: (grid if k == "time" else np.interp(grid, t, v)) for k, v in results.items()}

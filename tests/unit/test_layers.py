@@ -12,7 +12,7 @@ LAYERS = ("store", "spec", "engine", "results", "interop", "commands", "cli")
 DEFERRED = {"numpy", "scipy", "matplotlib", "dask", "distributed", "pyarrow", "psutil", "libcosimpy", "pythonfmu",
             "tqdm", "pymor", "orjson"}
 #: Modules of the suite that only some paths need and that load a heavy package (imported where needed, with why).
-DEFERRED_MODULES = {"fmus.controller.report", "fmus.native.generate"}
+DEFERRED_MODULES = {"fmus.controller.model", "fmus.controller.report", "fmus.native.generate", "fmus.ph"}
 #: The one module that defers the project's own modules: the parser, so that --help loads no numpy.
 DEFERS_ALL = {"orchestrator.cli"}
 
