@@ -81,9 +81,35 @@ def _energy(energy: dict) -> dict:
 
 
 # --------------------------------------------------- metrics streamed from the files (memory O(block))
-def _blocks(path: str, block_bytes: int = 1 << 20):
-    """(t, y) blocks of ``time`` and :data:`OUTPUT` of a results.csv, checked as :mod:`fmus.metrics` checks."""
+#: A results.csv up to this size has its (t, y) blocks kept after the first complete pass (16 bytes a row, at
+#: most about 9 MB), so the summary's passes parse it once; a larger file is read again each pass (memory O(block)).
+_CACHE_BYTES = 64 << 20
+_cache: dict = {}
 
+
+def _blocks(path: str, block_bytes: int = 1 << 20):
+    """(t, y) blocks of ``time`` and :data:`OUTPUT` of a results.csv, checked as :mod:`fmus.metrics` checks.
+
+    The blocks of a file of at most :data:`_CACHE_BYTES` are kept once read to the end (the same file: path,
+    size, inode and modification time); the passes after the first take them from memory."""
+    st = os.stat(path)
+    key = (os.path.abspath(path), block_bytes, st.st_size, st.st_ino, st.st_mtime_ns)
+    if key in _cache:
+        yield from _cache[key]
+        return
+    keep = [] if st.st_size <= _CACHE_BYTES else None
+    for t, y in _parsed_blocks(path, block_bytes):
+        if keep is not None:
+            keep.append((t, y))
+        yield t, y
+    if keep is not None:
+        while len(_cache) >= 4:                    # the run and its twin, with room: never grows with a sweep
+            _cache.pop(next(iter(_cache)))
+        _cache[key] = keep
+
+
+def _parsed_blocks(path: str, block_bytes: int):
+    """The blocks of :func:`_blocks`, parsed from the file."""
     last = -math.inf
     for _, a in iter_csv(path, ["time", OUTPUT], block_bytes):
         if not len(a):
