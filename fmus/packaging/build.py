@@ -234,13 +234,35 @@ def runtime_record(identifier: str, guid: str, env: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: (compiler command, flags, source and headers digest) -> the compiled runtime's bytes, kept for the process:
+#: a sweep worker builds the FMUs of one true plant after another and compiles the runtime once, not per plant.
+_RUNTIME_BYTES: dict = {}
+
+
 def compile_python_runtime(dest: Path, cc: str | None = None) -> Path:
-    """Compile :data:`PY_RUNTIME_SOURCE` into the shared library ``dest`` (C99, libc and libdl only)."""
+    """Compile :data:`PY_RUNTIME_SOURCE` into the shared library ``dest`` (C99, libc and libdl only).
+
+    The same compiler, flags, source and FMI headers give the same library: compiled once per process,
+    later calls write the bytes of the first compilation."""
     from fmus.native.generate import compile_flags, fmi_headers_dir  # the C toolchain's flags: only to compile
 
     cc = cc or os.environ.get("CC", "cc")
     cmd = [cc, *compile_flags(), "-fvisibility=default", "-I", str(fmi_headers_dir()), "-o", str(dest),
            str(PY_RUNTIME_SOURCE), "-ldl", "-s"]
+    h = hashlib.sha256(" ".join([shutil.which(cc) or cc, *cmd[1:]]).replace(str(dest), "").encode())
+    h.update(PY_RUNTIME_SOURCE.read_bytes())
+    for f in sorted(fmi_headers_dir().glob("fmi2*.h")):
+        h.update(f.read_bytes())
+    key = h.hexdigest()
+    if key in _RUNTIME_BYTES:
+        Path(dest).write_bytes(_RUNTIME_BYTES[key])
+        return dest
+    _compile_python_runtime(cmd, cc)
+    _RUNTIME_BYTES[key] = Path(dest).read_bytes()
+    return dest
+
+
+def _compile_python_runtime(cmd: list, cc: str) -> None:
     try:
         r = __import__("subprocess").run(cmd, capture_output=True, text=True)
     except OSError as exc:
@@ -248,7 +270,6 @@ def compile_python_runtime(dest: Path, cc: str | None = None) -> Path:
                          "compiler for their runtime (set CC)") from None
     if r.returncode != 0 or r.stderr.strip():
         raise BuildError(f"compiling the FMU runtime failed or warned ({' '.join(cmd)}):\n{r.stderr}")
-    return dest
 
 
 def unit_dependencies(name: str, info: dict) -> tuple:
