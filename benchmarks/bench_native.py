@@ -11,37 +11,46 @@ processes counts as little as possible):
 2. the closed-loop scenario with native units, 10^4 macro steps of 0.01 s:
    our jacobi and implicit (the clamp kept by the master), with the scenario's
    recording and with recording every 100th step (jacobi recording every step
-   also with the reference row formatter, ``repr`` of each number), and, on the constraint-free
-   system exported as SSP (BeamClamped + Object + Controller), our jacobi
-   against libcosim's fixed-step algorithm and ecos (ecospy, when installed with the OS's libtbb12) on
-   the same native FMUs (libcosim and ecos in
-   a child process, as it runs by default and with its worker threads confined
-   to one CPU; ours also on one CPU); targets: jacobi <= 30 us per macro step,
-   implicit <= 2x jacobi, our jacobi faster than libcosim and ecos (``run_system`` takes the compiled
-   block-stepping kernel, orchestrator/engine/kernel.py);
-3. the size of each FMU (target < 100 KB for the native ones).
+   also with the reference row formatter, ``repr`` of each number); targets: jacobi <= 30 us per
+   macro step, implicit <= 2x jacobi (``run_system`` takes the compiled block-stepping kernel,
+   orchestrator/engine/kernel.py);
+3. the size of each FMU (target < 100 KB for the native ones);
+4. ("peers") the constraint-free system exported as SSP (BeamClamped + Object + Controller): our jacobi
+   (``run_system`` with the scenario's recording) against libcosim's fixed-step algorithm and ecos
+   (ecospy; skipped with the reason when ecospy or the OS's libtbb.so.12 is missing) on the same native
+   FMUs, CPU time per macro step (libcosim and ecos in a child process, as they run by default and
+   confined to one CPU; ours also on one CPU), and, with valgrind, the instructions per macro step of
+   ours and of ecos (callgrind, the difference of two run lengths, so start-up cancels); targets: ours
+   fewer instructions than ecos and less CPU time than both.
+
+With ``--json docs/timings.json`` the figures and the quotes the documents make of them are written
+into that file's section "bench_native" (benchmarks/timings.py; tests/unit/test_docs_numbers.py checks
+the quotes).
 
 Times are CPU time of this process (``time.process_time``: libcosim's worker
 threads included), best of the repeats; wall-clock figures are printed beside
 them, as on a shared machine they are inflated by the other processes.
 
-Run: flock /tmp/bench.lock python benchmarks/bench_native.py [--steps 10000] [--repeat 3]
+Run: flock /tmp/bench.lock python benchmarks/bench_native.py [--steps 10000] [--repeat 3] [--only peers] [--json docs/timings.json]
 """
 import argparse
 import gc
 import os
+import shutil
 import sys
 import tempfile
 import time
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy, as `python -m orchestrator` sets it
 
-from fmus.parameters import PlantParameters
-from fmus.packaging.build import build_fmus
-from orchestrator.engine.fmu import FmuUnit
-from orchestrator.engine.master import run_system
-from orchestrator.interop.ssp import export_ssp, to_clamped
-from orchestrator.spec.scenario import load_scenario
+import numpy as np  # noqa: E402
+
+from fmus.parameters import PlantParameters  # noqa: E402
+from fmus.packaging.build import build_fmus  # noqa: E402
+from orchestrator.engine.fmu import FmuUnit  # noqa: E402
+from orchestrator.engine.master import run_system  # noqa: E402
+from orchestrator.interop.ssp import export_ssp, to_clamped  # noqa: E402
+from orchestrator.spec.scenario import load_scenario  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NAMES = ["Beam", "BeamClamped", "Object", "Controller"]
@@ -160,47 +169,52 @@ def beam_step(args):
     for k in ("raw", "lean", "fmpy"):
         print(f"   {k:4s}: native N = 1000 / N = 10 = {res[1000]['nat_' + k] / res[10]['nat_' + k]:6.2f} (target <= 10); "
               f"pythonfmu / native at N = 10 = {res[10]['py_' + k] / res[10]['nat_' + k]:6.1f}x (target >= 50)")
+    return {str(N): v for N, v in res.items()}
+
+
+def _ours(args, s, alg, fmu_dir, tmp, every=1, steps=None):
+    """(CPU s per step, wall s per step, wall s inside FMI calls per step, FMI calls per step) of ``run_system``.
+
+    CPU time per step = (least CPU of the runs of ``steps`` - least CPU of the runs of steps / 10) / (0.9 steps),
+    each the least of ``--repeat`` runs, interleaved; so the set-up of a run (extraction, instantiation) cancels."""
+    steps, h = steps or args.steps, 0.01
+    paths = {n: os.path.join(fmu_dir, u.fmu) for n, u in s.units.items()}
+    cpu = {steps // 10: [], steps: []}
+    loop = []
+    for i in range(args.repeat):
+        for n in (steps // 10, steps):
+            gc.collect()
+            c0 = time.process_time()
+            r = run_system(s, os.path.join(tmp, f"{s.name}_{alg}_{every}_{i}_{n}"), algorithm=alg, stop_time=n * h,
+                           step_size=h, progress=False, record_every=every, paths=paths)
+            cpu[n].append(time.process_time() - c0)
+        e = r.energy
+        loop.append((e["loop_time_s"] / steps, e["loop_fmi_call_time_s"] / steps, e["loop_fmi_calls"] / steps))
+    return ((min(cpu[steps]) - min(cpu[steps // 10])) / (steps - steps // 10),) + min(loop)
+
+
+def _native_fmus():
+    fmu_dir = os.path.join(ROOT, "build", "fmus-native")
+    build_fmus(PlantParameters(), 4, fmu_dir, backend="native")
+    return fmu_dir, load_scenario(os.path.join(ROOT, "scenarios", "closed_loop_step.toml"))
 
 
 def closed_loop(args):
     steps, h = args.steps, 0.01
-    fmu_dir = os.path.join(ROOT, "build", "fmus-native")
-    build_fmus(PlantParameters(), 4, fmu_dir, backend="native")
-    spec = load_scenario(os.path.join(ROOT, "scenarios", "closed_loop_step.toml"))
+    fmu_dir, spec = _native_fmus()
     tmp = tempfile.mkdtemp(prefix="bench_native_")
-
-    def ours(s, alg, every=1):
-        """(CPU s per step, wall s per step, wall s inside FMI calls per step, FMI calls per step), best of repeat.
-
-        CPU time per step = (CPU of a run of ``steps`` - CPU of a run of steps / 10) / (0.9 steps), so the
-        set-up of a run (extraction, instantiation) cancels."""
-        paths = {n: os.path.join(fmu_dir, u.fmu) for n, u in s.units.items()}
-        times = []
-        for i in range(args.repeat):
-            cpu = []
-            for n in (steps // 10, steps):
-                gc.collect()
-                c0 = time.process_time()
-                r = run_system(s, os.path.join(tmp, f"{alg}_{every}_{i}_{n}"), algorithm=alg, stop_time=n * h,
-                               step_size=h, progress=False, record_every=every, paths=paths)
-                cpu.append(time.process_time() - c0)
-            e = r.energy
-            times.append(((cpu[1] - cpu[0]) / (steps - steps // 10), e["loop_time_s"] / steps,
-                          e["loop_fmi_call_time_s"] / steps, e["loop_fmi_calls"] / steps))
-        return min(times)
-
     print(f"2. closed-loop scenario, native units, N = 10, {steps} macro steps of {h} s, best of {args.repeat}")
     per = {}
     for alg in ("jacobi", "implicit"):
         for every in (1, 100):
-            cpu, dt, fmi, calls = ours(spec, alg, every)
+            cpu, dt, fmi, calls = _ours(args, spec, alg, fmu_dir, tmp, every)
             per[alg, every] = cpu
             print(f"   ours {alg:9s} record every {every:3d} step(s): {cpu * 1e6:7.1f} us/step CPU "
                   f"(wall {dt * 1e6:6.1f} us; {calls:4.1f} FMI calls, wall {fmi * 1e6:5.1f} us inside them)")
     from orchestrator.store import csv as csv_store
     fast, csv_store._orjson = csv_store._orjson, None      # the reference formatter: repr of each number
     try:
-        cpu_repr = ours(spec, "jacobi", 1)[0]
+        cpu_repr = _ours(args, spec, "jacobi", fmu_dir, tmp, 1)[0]
     finally:
         csv_store._orjson = fast
     print(f"   ours jacobi    record every   1 step(s), rows formatted by repr: {cpu_repr * 1e6:7.1f} us/step CPU; "
@@ -209,47 +223,85 @@ def closed_loop(args):
           + ("" if fast is not None else " [orjson not installed: repr used for both]"))
     print(f"   implicit / jacobi = {per['implicit', 1] / per['jacobi', 1]:.2f} (recording every step), "
           f"{per['implicit', 100] / per['jacobi', 100]:.2f} (every 100th) (target <= 2)")
+    return {f"{alg}_every_{every}": v for (alg, every), v in per.items()} | {"jacobi_every_1_repr": cpu_repr}
+
+
+def peers(args):
+    """The constraint-free system of the exported SSP: ours against libcosim and ecos on the same native FMUs,
+    CPU time per macro step (ours: run_system with the scenario's recording, the compiled kernel) and, with
+    valgrind, instructions per macro step of ours and of ecos (callgrind; load-independent)."""
+    steps, h = args.peer_steps, 0.01
+    fmu_dir, spec = _native_fmus()
+    tmp = tempfile.mkdtemp(prefix="bench_native_")
     clamped = to_clamped(spec)
     paths = {n: os.path.join(fmu_dir, u.fmu) for n, u in clamped.units.items()}
-    jc = {every: ours(clamped, "jacobi", every) for every in (1, 100)}
+    print(f"4. the constraint-free system (BeamClamped + Object + Controller, the exported SSP), same native FMUs, "
+          f"{steps} macro steps of {h} s, best of {args.repeat}")
+    jc = {every: _ours(args, clamped, "jacobi", fmu_dir, tmp, every, steps) for every in (1, 100)}
     cpu0 = sorted(os.sched_getaffinity(0))[0]
     allowed = os.sched_getaffinity(0)
     os.sched_setaffinity(0, {cpu0})
     try:
-        jc1 = ours(clamped, "jacobi", 100)
+        jc1 = _ours(args, clamped, "jacobi", fmu_dir, tmp, 1, steps)
     finally:
         os.sched_setaffinity(0, allowed)
     bare = _bare(clamped, paths, "jacobi", steps, h, args.repeat)
+    bare_py = _bare(clamped, paths, "jacobi", steps, h, args.repeat, kernel=False)
     ssp = export_ssp(clamped, paths, os.path.join(tmp, "closed_loop.ssp"))
     lc, lc_wall = _libcosim(ssp, steps, h, args.repeat, None)
     lc1, lc1_wall = _libcosim(ssp, steps, h, args.repeat, cpu0)
-    print("   constraint-free system (BeamClamped + Object + Controller, the exported SSP), same native FMUs:")
-    print(f"   ours jacobi, recording every step     {jc[1][0] * 1e6:7.1f} us/step CPU (wall {jc[1][1] * 1e6:6.1f})")
-    print(f"   ours jacobi, recording every 100th    {jc[100][0] * 1e6:7.1f} us/step CPU (wall {jc[100][1] * 1e6:6.1f}); "
+    out = {"ours_every_1": jc[1][0], "ours_every_100": jc[100][0], "ours_every_1_one_cpu": jc1[0],
+           "ours_algorithm_alone": bare[0], "ours_algorithm_alone_python": bare_py[0], "libcosim": lc,
+           "libcosim_one_cpu": lc1}
+    print(f"   ours jacobi, recording every step     {jc[1][0] * 1e6:7.1f} us/step CPU (wall {jc[1][1] * 1e6:6.1f}); "
           f"on one CPU {jc1[0] * 1e6:.1f} (wall {jc1[1] * 1e6:.1f})")
-    print(f"   ours jacobi, the algorithm alone      {bare[0] * 1e6:7.1f} us/step CPU (no observer, no recording; "
-          f"{bare[1] * 1e6:.1f} us inside the {bare[2]:.0f} FMI calls)")
+    print(f"   ours jacobi, recording every 100th    {jc[100][0] * 1e6:7.1f} us/step CPU (wall {jc[100][1] * 1e6:6.1f})")
+    print(f"   ours jacobi, the algorithm alone      {bare[0] * 1e6:7.1f} us/step CPU (the kernel, no observer, no "
+          f"recording); its Python path {bare_py[0] * 1e6:.1f} us ({bare_py[1] * 1e6:.1f} us inside the "
+          f"{bare_py[2]:.0f} FMI calls)")
     print(f"   libcosim fixed-step (no observer)     {lc * 1e6:7.1f} us/step CPU (wall {lc_wall * 1e6:6.1f}); "
           f"its worker threads on one CPU {lc1 * 1e6:.1f} (wall {lc1_wall * 1e6:.1f})")
-    print(f"   ours / libcosim = {jc[1][0] / lc:.2f} (recording every step), {jc[100][0] / lc:.2f} (every 100th), "
-          f"CPU time (target < 1); both on one CPU: {jc1[0] / lc1:.2f} (every 100th)")
     why = ecos_missing()
     if why is not None:
         print(f"   ecos: skipped ({why})")
+        out["ecos_skipped"] = why
     else:
         ec, ec_wall = _ecos(ssp, steps, h, args.repeat, None)
         ec1, ec1_wall = _ecos(ssp, steps, h, args.repeat, cpu0)
-        print(f"   ecos fixed-step (ecospy, no observer)  {ec * 1e6:7.1f} us/step CPU (wall {ec_wall * 1e6:6.1f}); "
+        out.update(ecos=ec, ecos_one_cpu=ec1)
+        print(f"   ecos fixed-step (ecospy, no observer) {ec * 1e6:7.1f} us/step CPU (wall {ec_wall * 1e6:6.1f}); "
               f"on one CPU {ec1 * 1e6:.1f} (wall {ec1_wall * 1e6:.1f})")
-        print(f"   ours / ecos = {jc[1][0] / ec:.2f} (recording every step), {jc[100][0] / ec:.2f} (every 100th), "
-              f"CPU time (target < 1); both on one CPU: {jc1[0] / ec1:.2f} (every 100th)")
+    for peer in ("libcosim", "ecos"):
+        if peer in out:
+            print(f"   ours / {peer} CPU time = {out['ours_every_1'] / out[peer]:.2f} (ours recording every step; "
+                  f"target < 1); both on one CPU: {out['ours_every_1_one_cpu'] / out[peer + '_one_cpu']:.2f}")
+    if args.no_callgrind or shutil.which("valgrind") is None:
+        print("   instructions: skipped (" + ("--no-callgrind" if args.no_callgrind else "valgrind is not installed") + ")")
+        return out
+    from bench_master_instructions import ecos_instructions, per_step
+
+    short, long = args.callgrind_steps
+    ours_i = per_step(ROOT, fmu_dir, "clamped:jacobi:run", short, long)
+    out["ours_instructions"] = ours_i
+    line = (f"   instructions per macro step (callgrind, ({long} - {short}) steps): ours (run_system, recording every "
+            f"step) {ours_i / 1e3:.1f} k")
+    if "ecos" in out:
+        ec_i = (ecos_instructions(ssp, long) - ecos_instructions(ssp, short)) / (long - short)
+        out["ecos_instructions"] = ec_i
+        line += f", ecos {ec_i / 1e3:.1f} k; ours / ecos = {ours_i / ec_i:.2f} (target < 1)"
+    print(line)
+    return out
 
 
-def _bare(spec, paths, algorithm, steps, h, repeat):
-    """(CPU s per step, wall s inside FMI calls per step, FMI calls per step) of the coupling algorithm alone:
-    its ``step`` in a loop, no observer (what libcosim's figure without observers compares with), best of repeat."""
+def _bare(spec, paths, algorithm, steps, h, repeat, kernel=True):
+    """(CPU s per step, wall s inside FMI calls per step, FMI calls per step) of the coupling algorithm alone,
+    no observer (what libcosim's and ecos' figures without observers compare with), best of repeat:
+    ``kernel``: its ``steps`` in blocks of 500 through the compiled kernel (as run_system takes them), else
+    its Python ``step`` in a loop (then the FMI calls are timed; the kernel's are not)."""
     from orchestrator.engine.algorithms import Coupling, make_algorithm
+    from orchestrator.engine.kernel import attach_kernel
     from orchestrator.engine.observers import EnergyMonitor
+    from orchestrator.spec.grid import TimeGrid
 
     best_ = None
     for _ in range(repeat):
@@ -260,11 +312,23 @@ def _bare(spec, paths, algorithm, steps, h, repeat):
             c = Coupling(spec, units, watch=list(spec.record) + EnergyMonitor.watched(units))
             alg = make_algorithm(algorithm, c)
             alg.initialize(0.0)
+            if kernel:
+                why = attach_kernel(alg)
+                if why is not None:
+                    raise RuntimeError(f"the kernel cannot run this system: {why}")
+                alg.steps(np.arange(1) * h, h)   # the first step of a step size goes through Python (the probes)
+                pts = TimeGrid((steps + 1) * h, h, 1e8).points(1, steps + 1)
             f0, n0 = sum(u.call_time for u in units.values()), sum(u.calls for u in units.values())
             gc.collect()
             c0 = time.process_time()
-            for k in range(steps):
-                alg.step(k * h, h)
+            if kernel:
+                for k in range(0, steps, 500):
+                    done, err = alg.steps(pts[k:min(k + 500, steps)], h)
+                    if err is not None:
+                        raise err
+            else:
+                for k in range(steps):
+                    alg.step(k * h, h)
             cpu = (time.process_time() - c0) / steps
             fmi = (sum(u.call_time for u in units.values()) - f0) / steps
             calls = (sum(u.calls for u in units.values()) - n0) / steps
@@ -354,24 +418,103 @@ def _libcosim(ssp, steps, h, repeat, cpu):
 def sizes():
     print("3. FMU sizes (default plant), KB")
     nat = os.path.join(ROOT, "build", "fmus-native")
+    out = {}
     for name in NAMES:
         a = os.path.getsize(os.path.join(nat, f"{name}.fmu")) / 1000
         b = os.path.getsize(os.path.join(nat, ".pythonfmu", f"{name}.fmu")) / 1000
+        out[name] = {"native": a, "pythonfmu": b}
         print(f"   {name:12s} native {a:6.1f}   pythonfmu {b:6.1f}")
+    return out
+
+
+def claims(m: dict, args) -> list:
+    """The quotes docs/native.md and README.md make of these figures (see benchmarks/timings.py)."""
+    us = lambda x: f"{x * 1e6:.1f} us"
+    out = []
+    b = m.get("beam")
+    if b:
+        for N in ("10", "100", "1000"):
+            r = b[N]
+            out.append(("docs/native.md", f"| N = {N} | {r['nat_raw'] * 1e6:.2f} us | {r['nat_lean'] * 1e6:.2f} us | "
+                        f"{r['nat_fmpy'] * 1e6:.2f} us | {r['py_raw'] * 1e6:.1f} us | {r['py_fmpy'] * 1e6:.1f} us |",
+                        f"one Beam step with I/O, N = {N}"))
+        out.append(("README.md", f"| about {b['10']['py_raw'] * 1e6:.0f} us | about {b['10']['nat_raw'] * 1e6:.1f} us",
+                    "one Beam step, bare ctypes loop, N = 10"))
+        r10, r1k = b["10"], b["1000"]
+        out.append(("docs/native.md", f"Native is **{r10['py_raw'] / r10['nat_raw']:.1f}x** faster than pythonfmu at N = 10 "
+                    f"through bare ctypes calls ({r10['py_lean'] / r10['nat_lean']:.1f}x through `exchange_step`, "
+                    f"{r10['py_fmpy'] / r10['nat_fmpy']:.1f}x through fmpy's wrappers", "pythonfmu / native, N = 10"))
+        out.append(("docs/native.md", f"Native N = 1000 costs **{r1k['nat_raw'] / r10['nat_raw']:.1f}x** N = 10 through "
+                    f"bare calls", "native N = 1000 / N = 10, raw"))
+    lp = m.get("loop")
+    if lp:
+        out.append(("docs/native.md", f"| our jacobi | **{us(lp['jacobi_every_1'])}** | {us(lp['jacobi_every_100'])} |",
+                    "closed loop, jacobi, per macro step"))
+        out.append(("docs/native.md", f"| our implicit | {us(lp['implicit_every_1'])} | {us(lp['implicit_every_100'])} |",
+                    "closed loop, implicit, per macro step"))
+        out.append(("docs/native.md", f"implicit / jacobi = {lp['implicit_every_1'] / lp['jacobi_every_1']:.2f}",
+                    "closed loop, recording every step"))
+        out.append(("docs/native.md", f"Recording every step costs {(lp['jacobi_every_1'] - lp['jacobi_every_100']) * 1e6:.1f} "
+                    f"us per macro step with this formatter and {(lp['jacobi_every_1_repr'] - lp['jacobi_every_100']) * 1e6:.1f}"
+                    " us with `repr`", "closed loop, jacobi, every step - every 100th"))
+        out.append(("README.md", f"about {lp['jacobi_every_1'] * 1e6:.0f} us (implicit: about "
+                    f"{lp['implicit_every_1'] * 1e6:.0f} us)", "closed loop per macro step, native"))
+    z = m.get("sizes_kb")
+    if z:
+        nat = [v["native"] for v in z.values()]
+        py = [v["pythonfmu"] for v in z.values()]
+        out.append(("docs/native.md", f"{min(nat):.1f}-{max(nat):.1f} KB native", "FMU sizes"))
+        out.append(("docs/native.md", f"{min(py):.1f}-{max(py):.1f} KB for the pythonfmu ones", "FMU sizes"))
+    p = m.get("peers")
+    if p:
+        out.append(("docs/native.md", f"| ours, `run_system` (recording every step) | {us(p['ours_every_1'])} | "
+                    f"{us(p['ours_every_1_one_cpu'])} |", "constraint-free SSP system, ours"))
+        out.append(("docs/native.md", f"| ours, the coupling algorithm alone (the kernel, no observer) | "
+                    f"{us(p['ours_algorithm_alone'])} | |", "constraint-free SSP system, ours without observers"))
+        out.append(("docs/native.md", f"| libcosim (fixed step, no observer) | {us(p['libcosim'])} | "
+                    f"{us(p['libcosim_one_cpu'])} |", "constraint-free SSP system, libcosim"))
+        if "ecos" in p:
+            out.append(("docs/native.md", f"| ecos (ecospy, fixed step, no observer) | {us(p['ecos'])} | "
+                        f"{us(p['ecos_one_cpu'])} |", "constraint-free SSP system, ecos"))
+        for peer in ("libcosim", "ecos"):
+            if peer in p:
+                out.append(("docs/native.md", f"ours / {peer} = {p['ours_every_1'] / p[peer]:.2f}",
+                            f"constraint-free SSP system, CPU time, ours recording every step / {peer}"))
+        if "ours_instructions" in p and "ecos_instructions" in p:
+            out.append(("docs/native.md", f"ours {p['ours_instructions'] / 1e3:.1f} k, ecos "
+                        f"{p['ecos_instructions'] / 1e3:.1f} k instructions per macro step",
+                        "constraint-free SSP system, callgrind"))
+    return out
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=10_000, help="macro steps of the closed loop (default 10000)")
     ap.add_argument("--repeat", type=int, default=3, help="timings per figure; the best is printed (default 3)")
-    ap.add_argument("--only", choices=("beam", "loop", "sizes"), default=None, help="run one part only")
+    ap.add_argument("--only", choices=("beam", "loop", "sizes", "peers"), default=None, help="run one part only")
+    ap.add_argument("--peer-steps", type=int, default=30_000, help="peers: macro steps of each system (default 30000, "
+                    "300 s: the constraint-free jacobi stays within the energy watchdog's tolerance until about 358 s)")
+    ap.add_argument("--no-callgrind", action="store_true", help="peers: skip the instruction counts (valgrind)")
+    ap.add_argument("--callgrind-steps", type=int, nargs=2, default=(300, 1500), metavar=("SHORT", "LONG"),
+                    help="peers: the two run lengths whose difference the instruction counts are taken over")
+    ap.add_argument("--json", default=None, metavar="FILE", help="write the figures to FILE (section \"bench_native\" "
+                    "of the docs' timing file, see benchmarks/timings.py)")
     args = ap.parse_args(argv)
+    measured = {}
     if args.only in (None, "beam"):
-        beam_step(args)
+        measured["beam"] = beam_step(args)
     if args.only in (None, "loop"):
-        closed_loop(args)
+        measured["loop"] = closed_loop(args)
     if args.only in (None, "sizes", "loop"):
-        sizes()
+        measured["sizes_kb"] = sizes()
+    if args.only in (None, "peers"):
+        measured["peers"] = peers(args)
+    if args.json:
+        from timings import update_section
+
+        update_section(args.json, "bench_native", measured,
+                       " ".join(["python benchmarks/bench_native.py", *(sys.argv[1:] if argv is None else argv)]),
+                       lambda m: claims(m, args))
     return 0
 
 
