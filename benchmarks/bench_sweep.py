@@ -3,6 +3,7 @@
 Run under the shared lock so that no two timings overlap::
 
     flock /tmp/bench.lock python benchmarks/bench_sweep.py [--memory-samples 500] [--skip-backends]
+        [--backends-every K] [--json docs/timings.json]
 
 1. Throughput: the same 16-sample sweep (8 true plants x 2 controllers, 20 s co-simulations at
    h = 0.01, builds included) on a LocalCluster of 1 and of 2 worker processes; samples per minute
@@ -130,39 +131,60 @@ def memory(tmp, n):
 ROBUSTNESS = os.path.join(ROOT, "scenarios", "robustness_mass_stiffness.toml")
 
 
-def backends(tmp, workers=2):
+def backends(tmp, workers=2, every=1):
     """The shipped robustness sweep (162 samples: 81 true plants x 2 controllers, 60 s at h = 0.05, implicit),
     builds included, with native and with pythonfmu units on the same LocalCluster; samples per minute of
-    each and the ratio (target >= 5)."""
+    each and the ratio (target >= 5). ``every`` > 1: both backends run the same evenly spread subset, every
+    ``every``-th sample of the sweep's order (said in the output)."""
+    import re
+
     with open(ROBUSTNESS) as f:
         text = f.read()
     out = {}
     cluster, client = _cluster(workers)
     try:
         for backend in ("native", "pythonfmu"):   # warm the workers (imports, first FMU of each backend)
-            import re
-
             warm = re.sub(r"values = \[[^\]]*\]", "values = [1.0]", text).replace("60.0", "1.0")
             warm = warm.replace('metric = "cosim"', f'metric = "cosim"\nbackend = "{backend}"')
             run_sweep(parse_sweep(ROBUSTNESS, warm), os.path.join(tmp, f"warm_{backend}"), client=client,
                       progress=False)
         for backend in ("native", "pythonfmu"):
             spec = parse_sweep(ROBUSTNESS, text.replace('metric = "cosim"', f'metric = "cosim"\nbackend = "{backend}"'))
+            total = len(spec.samples)
+            spec.samples = spec.samples[::every]
+            if every > 1:
+                print(f"  {backend}: the subset of every {every}th sample: {len(spec.samples)} of the sweep's {total} "
+                      "(the same samples for both backends)", flush=True)
             t0 = time.perf_counter()
             s = run_sweep(spec, os.path.join(tmp, f"robust_{backend}"), client=client, progress=False)
             wall = time.perf_counter() - t0
             recs = list(_read_records(os.path.join(tmp, f"robust_{backend}", "records.jsonl")).values())
             inside = float(np.mean([r["sample_wall_s"] for r in recs]))
             steppers = sorted({str(r.get("stepper")) for r in recs})
-            out[backend] = len(recs) / wall * 60.0
+            out[backend] = {"samples_per_min": len(recs) / wall * 60.0, "samples": len(recs), "of": total,
+                            "every": every, "wall_s": wall, "failed": s["failed"], "mean_sample_s": inside,
+                            "stepper": steppers}
             print(f"  robustness sweep, {backend} units: {len(recs)} samples ({s['failed']} failed) in {wall:.1f} s "
-                  f"on {workers} workers = {out[backend]:.1f} samples/min (mean time inside a sample task "
-                  f"{inside:.2f} s; stepper {', '.join(steppers)})", flush=True)
+                  f"on {workers} workers = {out[backend]['samples_per_min']:.1f} samples/min (mean time inside a "
+                  f"sample task {inside:.2f} s; stepper {', '.join(steppers)})", flush=True)
     finally:
         client.close()
         cluster.close()
-    print(f"robustness sweep: native / pythonfmu samples per minute = {out['native'] / out['pythonfmu']:.2f} "
-          "(target >= 5)")
+    out["ratio"] = out["native"]["samples_per_min"] / out["pythonfmu"]["samples_per_min"]
+    print(f"robustness sweep: native / pythonfmu samples per minute = {out['ratio']:.2f} (target >= 5)"
+          + (f"; on the subset of every {every}th sample ({out['native']['samples']} of {out['native']['of']})"
+             if every > 1 else ""))
+    return out
+
+
+def claims(b: dict) -> list:
+    """The quotes docs/native.md and README.md make of the backends figures (see benchmarks/timings.py)."""
+    n, p = b["native"], b["pythonfmu"]
+    sub = f" (every {n['every']}th sample: {n['samples']} of {n['of']})" if n["every"] > 1 else f" ({n['samples']} samples)"
+    q = (f"{n['samples_per_min']:.1f} samples per minute with native units, {p['samples_per_min']:.1f} with pythonfmu "
+         f"units: {b['ratio']:.1f}x{sub}")
+    return [("docs/native.md", q, "robustness sweep, 2 workers, builds included"),
+            ("README.md", f"{b['ratio']:.1f}x the samples per minute", "robustness sweep native / pythonfmu")]
 
 
 def main():
@@ -170,10 +192,20 @@ def main():
     ap.add_argument("--memory-samples", type=int, default=500)
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--skip-backends", action="store_true", help="skip the robustness sweep native vs pythonfmu")
+    ap.add_argument("--backends-every", type=int, default=1, metavar="K",
+                    help="robustness sweep: run every K-th sample only (the same subset for both backends)")
+    ap.add_argument("--json", default=None, metavar="FILE", help="write the backends figures to FILE (section "
+                    "\"bench_sweep\" of the docs' timing file, see benchmarks/timings.py)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmp:
         if not args.skip_backends:
-            backends(tmp)
+            b = backends(tmp, every=args.backends_every)
+            if args.json:
+                sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+                from timings import update_section
+
+                update_section(args.json, "bench_sweep", {"backends": b},
+                               " ".join(["python benchmarks/bench_sweep.py", *sys.argv[1:]]), claims(b))
         if not args.skip_throughput:
             throughput(tmp)
         if args.memory_samples:
