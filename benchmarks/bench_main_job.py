@@ -166,6 +166,8 @@ def claims(m: dict) -> list:
             b, a = job["rev"][0], job["this"][0]
             out.append(("docs/native.md", f"{b:.2f} s before, {a:.2f} s after (after / before = {a / b:.2f}",
                         "main job, native, --rev before against this tree, interleaved"))
+            out.append(("docs/native.md", f"byte-identical `results.csv` (run and twin): {'yes' if job['same'] else 'NO'}",
+                        "main job, native, --rev: the two trees' results.csv compared"))
     st = m.get("startup")
     if st:
         out.append(("docs/native.md", f"`--help` takes {st['--help']['wall_s']:.3f} s wall", "start-up, best of the repeats"))

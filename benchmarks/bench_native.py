@@ -463,8 +463,10 @@ def claims(m: dict, args) -> list:
     if z:
         nat = [v["native"] for v in z.values()]
         py = [v["pythonfmu"] for v in z.values()]
-        out.append(("docs/native.md", f"{min(nat):.1f}-{max(nat):.1f} KB native", "FMU sizes"))
-        out.append(("docs/native.md", f"{min(py):.1f}-{max(py):.1f} KB for the pythonfmu ones", "FMU sizes"))
+        out.append(("docs/native.md", f"{min(nat):.1f}-{max(nat):.1f} KB native", "FMU sizes, native"))
+        out.append(("docs/native.md", f"{min(py):.1f}-{max(py):.1f} KB for the pythonfmu ones", "FMU sizes, pythonfmu"))
+        out.append(("README.md", f"| FMU size | about {round(sum(py) / len(py), -1):.0f} KB | about "
+                    f"{round(sum(nat) / len(nat), -1):.0f} KB |", "FMU sizes, means"))
     p = m.get("peers")
     if p:
         out.append(("docs/native.md", f"| ours, `run_system` (recording every step) | {us(p['ours_every_1'])} | "

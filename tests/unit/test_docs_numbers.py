@@ -4,7 +4,10 @@
   which lists every numeric token of the markdown: the two must agree token by token;
 * README.md, docs/theory.md and docs/sweeps.md quote figures listed in docs/claims.json
   (benchmarks/docs_claims.py): each quote must appear verbatim in its document, and each design figure
-  it was formatted from must still equal the one in design_report.json.
+  it was formatted from must still equal the one in design_report.json;
+* README.md and docs/native.md quote the timing figures of docs/timings.json, one section per benchmark
+  (bench_native.py, bench_main_job.py, bench_sweep.py with ``--json docs/timings.json``; benchmarks/timings.py):
+  each quote must appear verbatim in its document.
 """
 import importlib.util
 import json
@@ -59,3 +62,11 @@ def test_the_checks_fail_when_a_quoted_figure_differs():
     c = claims[0]
     text = (ROOT / c["doc"]).read_text().replace(c["quote"], c["quote"].replace("e-", "0e-", 1) + "x")
     assert claim_problems([c], lambda d: text)
+
+
+def test_quoted_timings_appear_in_their_documents():
+    doc = json.loads((ROOT / "docs" / "timings.json").read_text())
+    claims = [c for sec in doc["sections"].values() for c in sec["claims"]]
+    assert {"bench_native", "bench_main_job", "bench_sweep"} <= set(doc["sections"])
+    assert claims
+    assert claim_problems(claims, lambda d: (ROOT / d).read_text()) == []
