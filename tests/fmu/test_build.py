@@ -82,3 +82,17 @@ def test_controller_description_validation():
         controller_from_dict({"Rc": [[1.0]], "Qc": [[1.0]], "plant_parameters": {}, "plant_fingerprint": ""})
     with pytest.raises(ControllerFileError, match="R is not positive semidefinite"):
         controller_from_dict(dict(good, Rc=[[-1.0]]))
+
+
+def test_the_python_runtime_is_compiled_once_per_process(tmp_path, monkeypatch):
+    """The pythonfmu units' C runtime: the second build in a process writes the bytes of the first compilation."""
+    from fmus.packaging import build as b
+
+    monkeypatch.setattr(b, "_RUNTIME_BYTES", {})
+    first = b.compile_python_runtime(tmp_path / "a.so").read_bytes()
+
+    def no_compiler(*args):
+        raise AssertionError("compiled again")
+
+    monkeypatch.setattr(b, "_compile_python_runtime", no_compiler)
+    assert b.compile_python_runtime(tmp_path / "b.so").read_bytes() == first
