@@ -145,3 +145,18 @@ def test_runs_on_different_time_grids_are_compared_on_this_runs_times(tmp_path):
     (short / "energy.json").write_text("{}")
     with pytest.raises(SummaryError, match="cannot be compared"):
         summary_from_folders(str(tmp_path / "run"), str(short))
+
+
+def test_a_rewritten_results_file_is_read_again(tmp_path):
+    """The summary keeps a parsed results.csv for its later passes, never a stale copy of a changed file."""
+    import numpy as np
+
+    from orchestrator.results.summary import summary_from_folders
+    _fake_run(tmp_path / "run", 0.0)
+    first = summary_from_folders(str(tmp_path / "run"))
+    assert summary_from_folders(str(tmp_path / "run")) == first      # from the kept blocks: the same figures
+    t = np.linspace(0.0, 10.0, 101)
+    np.savetxt(tmp_path / "run" / "results.csv", np.column_stack([t, 2 * np.sin(t)]), delimiter=",",
+               header="time,object.q_2", comments="")
+    again = summary_from_folders(str(tmp_path / "run"))
+    assert again["theta_b"]["peak"] == pytest.approx(2 * first["theta_b"]["peak"], rel=1e-12)
