@@ -101,7 +101,7 @@ class UnitData(SimpleNamespace):
     """Everything ``unit_data.c`` holds (see ph_unit.h), as numpy/scipy objects."""
 
 
-def _coo(M) -> "scipy.sparse.coo_matrix":
+def _coo(M):
     import scipy.sparse as sp  # scipy (0.2 s to import): only when a unit is generated, not for the digest of a run
     A = sp.coo_matrix(M, dtype=float)
     A.sum_duplicates()
