@@ -377,7 +377,10 @@ static int tw_row(const phBand *b, int s) {
 static phBand tw_layout(int n, int K) {
     phBand b;
     b.n = n;
-    b.K = K;
+    /* a diagonal M (K = 0, e.g. the static feedback's lag: J = 0, R and Q diagonal) is stored as a band of
+     * half-width 1 with zeros beside the diagonal: the sweeps are compiled for K = 1..4 only */
+    b.K = K < 1 ? 1 : K;
+    K = b.K;
     if (K >= 1 && K <= 4 && n >= 4 * K + 8) {   /* two recurrences of at least K + 4 rows each */
         b.w = K;
         b.p = (n - K) / 2;

@@ -7,7 +7,7 @@ import pytest
 from fmus.parameters import PlantParameters
 
 
-def _build_native(tmp_path_factory, folder, params, names=None):
+def _build_native(tmp_path_factory, folder, params, names=None, **design):
     """Native FMUs built from ``params`` into a new session folder (skips without a C compiler)."""
     from fmus.packaging.build import build_fmus
 
@@ -15,7 +15,7 @@ def _build_native(tmp_path_factory, folder, params, names=None):
     if shutil.which(cc) is None:
         pytest.skip(f"no C compiler ({cc}): the native backend needs one to build its FMUs")
     out = tmp_path_factory.mktemp(folder)
-    build_fmus(params, 4, str(out), names=names, backend="native")
+    build_fmus(params, 4, str(out), names=names, backend="native", **design)
     return str(out)
 
 
@@ -29,6 +29,13 @@ def native_dir(tmp_path_factory):
 def reference_dir(native_dir):
     """The pythonfmu FMUs of the same build (the reference of every comparison)."""
     return os.path.join(native_dir, ".pythonfmu")
+
+
+@pytest.fixture(scope="session")
+def static_controller_dir(tmp_path_factory):
+    """Native Controller of the static rate feedback (a diagonal pH lag: M(h) has band half-width 0)."""
+    return _build_native(tmp_path_factory, "native_static", PlantParameters(), names=["Controller"],
+                         synthesis="static")
 
 
 @pytest.fixture(scope="session")
