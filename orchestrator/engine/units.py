@@ -101,7 +101,10 @@ def _fmu_conflicts(fmu_dir: str, names, params, design) -> list:
                        f"{params.fingerprint()}")
         elif name == "Controller":
             have = info.get("controller", {}).get("design", {})
-            diff = [k for k in design if k in have and k != "allow_failed_checks" and have[k] != design[k]]
+            # a static feedback has no order (its design records 0 whatever order the [build] table names)
+            unused = {"order"} if have.get("synthesis") == design.get("synthesis") == "static" else set()
+            diff = [k for k in design if k in have and k != "allow_failed_checks" and k not in unused
+                    and have[k] != design[k]]
             if diff:
                 out.append(f"{path} has a controller designed with " + ", ".join(
                     f"{k} = {have[k]}" for k in diff) + ", the scenario asks for " + ", ".join(
