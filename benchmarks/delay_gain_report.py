@@ -5,18 +5,22 @@ scenarios/robustness_delay_gain.toml --out OUT`` and writes, between the markers
 ``<!-- delay-gain:begin -->`` and ``<!-- delay-gain:end -->`` of docs/sweeps.md, per design and bond
 kind: the verdict of every (delay, N) cell at nominal actuator gains with the growth rate of the
 co-simulated loop, and the stable fraction of the actuator-gain draws per cell; plus the check of
-the co-simulated subset. ``--print`` only prints the text.
+the co-simulated subset; and copies the sweep's two figures to docs/figures (FIGURES). ``--print`` only prints
+the text.
 
 Run: python benchmarks/delay_gain_report.py results/robustness_delay_gain [--print]
 """
 import argparse
 import json
 import os
+import shutil
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOC = os.path.join(ROOT, "docs", "sweeps.md")
 BEGIN, END = "<!-- delay-gain:begin -->", "<!-- delay-gain:end -->"
+#: the sweep's figure -> its copy in docs/figures (docs/sweeps.md shows the copies)
+FIGURES = {"stability_delay_map.png": "delay_gain_stability_map.png", "gain_robustness.png": "delay_gain_robustness.png"}
 
 
 def report(out: str) -> str:
@@ -50,6 +54,20 @@ def report(out: str) -> str:
     if any(m["gain_draws"] for m in maps.values()):
         lines += table("Stable fraction of the actuator-gain draws (Latin hypercube in [0.5, 2]^3), per cell:",
                        "gain_draws", lambda c: "--" if c is None else f"{c['stable']}/{c['draws']}")
+    tot = ["Totals per design and bond kind (every delay and mesh): stable cells at nominal gains, stable gain draws,",
+           "and the same without delay (T = 0) and with a delay (T > 0):", "",
+           "| design | bonds | nominal, all | draws, all | draws, T = 0 | draws, T > 0 |", "|" + " --- |" * 6]
+    for dsg in designs:
+        for kind in kinds:
+            m = maps[f"{dsg}/{kind}"]
+            nom, dr = m["nominal_gains"], m["gain_draws"]
+
+            def frac(cells):
+                return f"{sum(c['stable'] for c in cells)}/{sum(c['draws'] for c in cells)}"
+            tot.append(f"| {dsg} | {kind} | {sum(bool(c['stable']) for c in nom)}/{len(nom)} | {frac(dr)} | "
+                       f"{frac([c for c in dr if c['delay'] == 0])} | {frac([c for c in dr if c['delay'] > 0])} |")
+    if any(m["gain_draws"] for m in maps.values()):
+        lines += tot + [""]
     chk = s["eigen_vs_cosim"]
     cos = [r for r in recs if r.get("stable_cosim") is not None]
     lines.append(f"Co-simulated check: {len(cos)} samples co-simulated, {chk['checked']} of them decisive "
@@ -75,6 +93,8 @@ def main(argv=None):
     _, tail = rest.split(END, 1)
     with open(DOC, "w") as f:
         f.write(head + BEGIN + "\n" + text + END + tail)
+    for src, dst in FIGURES.items():
+        shutil.copyfile(os.path.join(args.out, src), os.path.join(ROOT, "docs", "figures", dst))
     print(text)
     return 0
 
