@@ -69,7 +69,7 @@ def report(out: str) -> str:
     if any(m["gain_draws"] for m in maps.values()):
         lines += tot + [""]
     chk = s["eigen_vs_cosim"]
-    cos = [r for r in recs if r.get("stable_cosim") is not None]
+    cos = [r for r in recs if r.get("prediction_error") is not None]     # co-simulated (verdict may be undecided)
     lines.append(f"Co-simulated check: {len(cos)} samples co-simulated, {chk['checked']} of them decisive "
                  f"(|growth| x T_run/4 >= 0.1), verdicts agree on {chk['agree']} of {chk['checked']}.")
     return "\n".join(lines) + "\n"

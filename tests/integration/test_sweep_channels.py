@@ -80,12 +80,13 @@ def test_quick_sweep_separates_designs_as_predicted(quick):
         recs = [json.loads(line) for line in f]
     assert all(r["eig_method"] == "sampled" for r in recs)
     # every co-simulated sample is the recursion of its predicted loop map (so it has the map's eigenvalues) ...
-    cos = [r for r in recs if r.get("stable_cosim") is not None]
+    # (co-simulated: a prediction error; the record's own verdict may be undecided, stable_cosim None)
+    cos = [r for r in recs if r.get("prediction_error") is not None]
     assert len(cos) >= 4 and all(r["prediction_error"] <= 1e-8 for r in cos)
     pc = summary["prediction_vs_cosim"]
     assert pc["checked"] == pc["agree"] == len(cos)
     # ... and its verdict from the record agrees with the eigenvalues wherever the record can decide
-    checked = [r for r in cos if r["cosim_decisive"]]
+    checked = [r for r in cos if r.get("cosim_decisive")]
     assert checked and all(r["stable_cosim"] == r["stable_eigen"] for r in checked)
     assert summary["eigen_vs_cosim"]["agree"] == summary["eigen_vs_cosim"]["checked"] == len(checked)
     # verdicts per design: at least two designs differ on some sample (paired by their axis values)
