@@ -2,7 +2,8 @@
 
 Part 1 (callgrind, load-independent): instructions per macro step of ``run_system`` on the closed-loop
 scenario with native units, the three actuator bonds direct, direct with a 10 ms delay, and wave bonds
-(matched impedance) with a 10 ms delay, for jacobi and implicit:
+(matched impedance) with a 10 ms delay, for jacobi and implicit, and the direct bonds once more on the
+Python path (``TIMOSHENKO_PH_KERNEL=0``: the path of every coupling with a delayed or wave bond):
 
     (instructions of a run of --long steps - those of --short steps) / (--long - --short)
 
@@ -61,10 +62,10 @@ def _impedance(fmu_dir):
     return [matched_impedance(c, i) for i in range(3)]
 
 
-def instructions(fmu_dir, case, steps, imp):
+def instructions(fmu_dir, case, steps, imp, env=None):
     from bench_master_instructions import instructions as counted
 
-    return counted(ROOT, fmu_dir, case, steps, _RUN, {"BENCH_IMPEDANCE": ",".join(repr(x) for x in imp)})
+    return counted(ROOT, fmu_dir, case, steps, _RUN, {"BENCH_IMPEDANCE": ",".join(repr(x) for x in imp), **(env or {})})
 
 
 def part1(fmu_dir, short, long):
@@ -73,11 +74,17 @@ def part1(fmu_dir, short, long):
           f"actuator bonds (wave impedance {', '.join(f'{b:.4g}' for b in imp)})")
     for alg in ("jacobi", "implicit"):
         row = {}
-        for kind in ("direct", "delayed", "wave"):
-            row[kind] = (instructions(fmu_dir, f"{kind}:{alg}", long, imp)
-                         - instructions(fmu_dir, f"{kind}:{alg}", short, imp)) / (long - short)
-        print(f"   {alg:9s} direct {row['direct'] / 1e3:8.1f} k   direct, 10 ms {row['delayed'] / 1e3:8.1f} k   "
+        # "python": the undelayed direct bonds on the Python path (the compiled kernel off), the path that
+        # steps every coupling with a delayed or wave bond
+        for kind, env in (("direct", None), ("python", {"TIMOSHENKO_PH_KERNEL": "0"}), ("delayed", None),
+                          ("wave", None)):
+            case = f"{'direct' if kind == 'python' else kind}:{alg}"
+            row[kind] = (instructions(fmu_dir, case, long, imp, env)
+                         - instructions(fmu_dir, case, short, imp, env)) / (long - short)
+        print(f"   {alg:9s} direct {row['direct'] / 1e3:8.1f} k   direct, Python path {row['python'] / 1e3:8.1f} k   "
+              f"direct, 10 ms {row['delayed'] / 1e3:8.1f} k   "
               f"wave, 10 ms {row['wave'] / 1e3:8.1f} k   wave / direct {row['wave'] / row['direct']:.3f}   "
+              f"wave / direct on the Python path {row['wave'] / row['python']:.3f}   "
               f"wave / delayed direct {row['wave'] / row['delayed']:.3f}")
 
 
