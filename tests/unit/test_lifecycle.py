@@ -340,6 +340,29 @@ def test_foreign_or_other_plant_fmus_are_conflicts(tmp_path):
                      "order = 4"]
 
 
+def test_static_feedback_controller_order_is_not_a_conflict(tmp_path):
+    """A static-feedback Controller records order 0 whatever [build] order says (it has none); another
+    synthesis or another static setting still is a conflict."""
+    import zipfile
+
+    from fmus.parameters import PlantParameters
+    from orchestrator.engine.units import _fmu_conflicts
+
+    same = PlantParameters()
+    with zipfile.ZipFile(tmp_path / "Controller.fmu", "w") as z:
+        z.writestr("resources/build_info.json", json.dumps({"parameters": same.to_dict(), "controller": {
+            "design": {"order": 0, "synthesis": "static", "input_weight": 0.1}}}))
+    assert _fmu_conflicts(str(tmp_path), ["Controller"], same,
+                          {"order": 4, "synthesis": "static", "input_weight": 0.1}) == []
+    assert _fmu_conflicts(str(tmp_path), ["Controller"], same,
+                          {"order": 4, "synthesis": "static", "input_weight": 0.2}) == [
+        f"{tmp_path}/Controller.fmu has a controller designed with input_weight = 0.1, the scenario asks for "
+        "input_weight = 0.2"]
+    assert _fmu_conflicts(str(tmp_path), ["Controller"], same, {"order": 4, "synthesis": "paper"}) == [
+        f"{tmp_path}/Controller.fmu has a controller designed with order = 0, synthesis = static, the scenario "
+        "asks for order = 4, synthesis = paper"]
+
+
 def test_status_update_on_a_full_disk_is_a_write_error(tmp_path, monkeypatch):
     ro = RunOutput(str(tmp_path / "o"))
     ro.open({})
