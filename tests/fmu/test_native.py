@@ -62,45 +62,39 @@ def test_native_energy_balance_from_outputs(pairs, name):
     assert np.all(np.diff(E_diss) >= 0)
 
 
-def test_native_static_controller_equals_pythonfmu(static_controller_dir):
-    """The static feedback's lag (J = 0, R and Q diagonal): a diagonal step matrix, which the band sweeps
-    (compiled for half-widths 1..4) once read outside of (a segmentation fault in fmi2DoStep)."""
+def _native_against_pythonfmu(folder, name, tag, seed):
+    """Random steps of the native unit ``name`` in ``folder`` and of its pythonfmu twin in ``folder/.pythonfmu``:
+    every output equal to 1e-12 (relative to max(1, its size)) and the native energy balance closed; the native
+    outputs."""
     runs = {}
-    for tag, d in (("py", os.path.join(static_controller_dir, ".pythonfmu")), ("native", static_controller_dir)):
-        u = open_unit(d, "Controller", instance=f"static_{tag}")
+    for kind, d in (("py", os.path.join(folder, ".pythonfmu")), ("native", folder)):
+        u = open_unit(d, name, instance=f"{tag}_{kind}")
         try:
-            runs[tag] = run_random(u, 2000, np.random.default_rng(12), step_sizes=STEP_SIZES,
-                                   record=u.names("output"))[0]
+            runs[kind] = run_random(u, 2000, np.random.default_rng(seed), step_sizes=STEP_SIZES,
+                                    record=u.names("output"))[0]
         finally:
             u.close()
     ref, nat = runs["py"], runs["native"]
     for var in ref:
         err = float(np.abs(ref[var] - nat[var]).max()) / max(1.0, float(np.abs(ref[var]).max()))
-        assert err <= 1e-12, f"static Controller.{var}: relative difference {err:.2e}"
+        assert err <= 1e-12, f"{tag}: {name}.{var}: relative difference {err:.2e}"
     H, E_in, E_diss = nat["H"], nat["E_in"], nat["E_diss"]
     scale = max(np.abs(H).max(), np.abs(E_in).max(), np.abs(E_diss).max())
     assert scale > 0 and np.abs((H - H[0]) - (E_in - E_diss)).max() <= 1e-12 * scale
+    return nat
+
+
+def test_native_static_controller_equals_pythonfmu(static_controller_dir):
+    """The static feedback's lag (J = 0, R and Q diagonal): a diagonal step matrix, which the band sweeps
+    (compiled for half-widths 1..4) once read outside of (a segmentation fault in fmi2DoStep)."""
+    _native_against_pythonfmu(static_controller_dir, "Controller", "static", 12)
 
 
 def test_native_beam_without_refinement_equals_pythonfmu(beam100_dir):
     """N = 100 (400 unknowns): the runtime's fused path without refinement (the Python stepper refines only
     dense systems) and the twisted band factorisation over long recurrences, against the pythonfmu Beam."""
-    runs = {}
-    for tag, d in (("py", os.path.join(beam100_dir, ".pythonfmu")), ("native", beam100_dir)):
-        u = open_unit(d, "Beam", instance=f"beam100_{tag}")
-        try:
-            runs[tag] = run_random(u, 2000, np.random.default_rng(11), step_sizes=STEP_SIZES,
-                                   record=u.names("output"))[0]
-        finally:
-            u.close()
-    ref, nat = runs["py"], runs["native"]
-    for var in ref:
-        err = float(np.abs(ref[var] - nat[var]).max()) / max(1.0, float(np.abs(ref[var]).max()))
-        assert err <= 1e-12, f"Beam (N = 100).{var}: relative difference {err:.2e}"
-    H, E_in, E_diss = nat["H"], nat["E_in"], nat["E_diss"]
-    scale = max(np.abs(H).max(), np.abs(E_in).max(), np.abs(E_diss).max())
-    assert np.abs((H - H[0]) - (E_in - E_diss)).max() <= 1e-12 * scale
-    assert np.abs(H).max() > 0.1
+    nat = _native_against_pythonfmu(beam100_dir, "Beam", "beam100", 11)
+    assert np.abs(nat["H"]).max() > 0.1
 
 
 @pytest.mark.parametrize("name", NAMES)
