@@ -83,14 +83,11 @@ class BuildError(RuntimeError):
 
 
 def _source_hash() -> str:
-    """The code an FMU is made of: :mod:`fmus`, this builder, the metadata module, licence, default experiment."""
+    """The code an FMU is made of: :mod:`fmus` (this builder and the metadata among it), licence, default experiment."""
 
     h = hashlib.sha256()
     for path in sorted([*FMUS_DIR.rglob("*.py"), *FMUS_DIR.rglob("*.c"), *FMUS_DIR.rglob("*.h")]):
         h.update(str(path.relative_to(FMUS_DIR)).encode())
-        h.update(path.read_bytes())
-    for path in (Path(__file__), Path(fmu_metadata.__file__)):
-        h.update(path.name.encode())
         h.update(path.read_bytes())
     h.update(license_text().encode())
     h.update(json.dumps(fmu_metadata.default_experiment(), sort_keys=True).encode())

@@ -181,9 +181,6 @@ def run_system(spec: SystemSpec, out: str, fmu_dir: str | None = None, algorithm
                 output.release()
 
 
-def _attach_kernel(alg):
-
-    return attach_kernel(alg)
 def _channel_problems(spec: SystemSpec, h: float, step_control) -> list:
     """Delayed bonds against the run's step: a delay must be a whole number of steps, and fixed steps."""
 
@@ -222,7 +219,7 @@ def _execute(spec, out, paths, algorithm, grid, record, record_every, progress, 
                             step_size=grid.h)
         alg = make_algorithm(algorithm, coupling)
         alg.initialize(0.0)
-        stepper = "python: " + (_attach_kernel(alg) or "") if kernel is not False else "python: asked for"
+        stepper = "python: " + (attach_kernel(alg) or "") if kernel is not False else "python: asked for"
         if alg.kernel is not None:
             stepper = "kernel"
         recorder = Recorder(os.path.join(out, "results.csv"), coupling, record, every=record_every)

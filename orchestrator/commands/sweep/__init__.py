@@ -80,19 +80,11 @@ import time
 
 from tqdm import tqdm
 
-from fmus.packaging.files import open_nofollow
-from orchestrator.commands.sweep.cluster import (
-    SweepOptionError,
-    _client,
-    _cosim_indices,
-    _submit,
-    _sweep_signals,
-    check_workers,
-    local_cluster,
-    max_workers,
-)
+from fmus.packaging.files import open_nofollow, write_text_nofollow
+from orchestrator.commands.sweep.cluster import (SweepOptionError, _client, _cosim_indices, _submit, _sweep_signals,
+                                                 check_workers, local_cluster, max_workers)
 from orchestrator.commands.sweep.metrics import cosim_metrics, monolithic, stability_verdict
-from orchestrator.commands.sweep.records import COLUMNS, _read_records, _write_nofollow, write_outputs
+from orchestrator.commands.sweep.records import COLUMNS, _read_records, write_outputs
 from orchestrator.commands.sweep.worker import build_controller_fmu, build_plant_fmus, run_sample, sample_scenario_text
 from orchestrator.spec.sweep import SweepError, SweepSpec, load_sweep
 from orchestrator.store.files import check_output_dir, json_dumps
@@ -203,7 +195,8 @@ def _run_locked(spec, out, scheduler, workers, progress, client, stop_after) -> 
             raise SweepError(out, [f"--out {out} holds the results of a different sweep ({old.get('name')}, digest "
                                    f"{old.get('digest')}; this one is {spec.digest}): choose another --out or "
                                    "delete the folder"])
-    _write_nofollow(state_path, json.dumps({"name": spec.name, "digest": spec.digest, "samples": len(spec.samples)}))
+    write_text_nofollow(state_path, json.dumps({"name": spec.name, "digest": spec.digest,
+                                                "samples": len(spec.samples)}))
     rec_path = os.path.join(out, "records.jsonl")
     by_key = {s.key: s for s in spec.samples}
     records = _read_records(rec_path, by_key, warn=lambda m: print(m, file=sys.stderr))
@@ -241,8 +234,9 @@ def _run_locked(spec, out, scheduler, workers, progress, client, stop_after) -> 
                     if series is not None:
                         sd = os.path.join(out, "series")
                         os.makedirs(sd, exist_ok=True)
-                        _write_nofollow(os.path.join(sd, f"sample{s.index:05d}.csv"), series)
-                        _write_nofollow(os.path.join(sd, f"sample{s.index:05d}.toml"), sample_scenario_text(spec, s, rec))
+                        write_text_nofollow(os.path.join(sd, f"sample{s.index:05d}.csv"), series)
+                        write_text_nofollow(os.path.join(sd, f"sample{s.index:05d}.toml"),
+                                            sample_scenario_text(spec, s, rec))
                     sink.write(json_dumps(rec) + "\n")
                     sink.flush()
                     os.fsync(sink.fileno())

@@ -13,7 +13,7 @@ import threading
 from urllib.parse import urlsplit
 
 from fmus.packaging.build import _source_hash
-from orchestrator.commands.sweep.records import _write_nofollow_bytes
+from fmus.packaging.files import write_text_nofollow
 from orchestrator.commands.sweep.worker import _guarded, build_controller_fmu, build_plant_fmus, run_sample
 from orchestrator.spec.sweep import SweepError, SweepSpec
 from orchestrator.store.signals import _raise_terminated
@@ -249,7 +249,7 @@ def _cached_or_submit(client, fmu_dir: str, tag: str, names, fn, *args):
         if isinstance(res, dict):
             os.makedirs(d, exist_ok=True)
             for n, data in res.items():
-                _write_nofollow_bytes(paths[n], data)     # beside and renamed, never through a link
+                write_text_nofollow(paths[n], data)     # beside and renamed, never through a link
     fut.add_done_callback(store)
     return fut
 

@@ -97,10 +97,6 @@ def _read_records(path: str, samples: dict | None = None, warn=None) -> dict:
     return out
 
 
-def _write_nofollow(path: str, text: str) -> None:
-    write_text_nofollow(path, text)
-
-
 def _table(spec: SweepSpec, records: dict) -> tuple:
     axis_cols = [f"axis:{a.name}" for a in spec.axes]
     rows = sorted(records.values(), key=lambda r: r["index"])
@@ -122,7 +118,7 @@ def write_outputs(spec: SweepSpec, out: str, records: dict, complete: bool, wall
     w.writerow([c.replace("axis:", "") for c in cols])
     for r in rows:
         w.writerow(["" if r.get(c) is None else r.get(c) for c in cols])
-    _write_nofollow(os.path.join(out, "sweep.csv"), buf.getvalue())
+    write_text_nofollow(os.path.join(out, "sweep.csv"), buf.getvalue())
     files = ["sweep.csv"]
     try:
         import pyarrow as pa  # optional: sweep.parquet only with pyarrow installed
@@ -141,7 +137,7 @@ def write_outputs(spec: SweepSpec, out: str, records: dict, complete: bool, wall
                                                          type=pa.string())
         sink = pa.BufferOutputStream()
         pq.write_table(pa.table(table), sink)
-        _write_nofollow_bytes(os.path.join(out, "sweep.parquet"), sink.getvalue().to_pybytes())
+        write_text_nofollow(os.path.join(out, "sweep.parquet"), sink.getvalue().to_pybytes())
         files.append("sweep.parquet")
     except ImportError:
         pass
@@ -159,12 +155,8 @@ def write_outputs(spec: SweepSpec, out: str, records: dict, complete: bool, wall
                          "complete" if summary["complete"] else "incomplete")
     if interrupted is not None:
         summary["signal"] = signal_name(interrupted.signum)
-    _write_nofollow(os.path.join(out, "sweep.json"), json_dumps(summary, indent=1) + "\n")
+    write_text_nofollow(os.path.join(out, "sweep.json"), json_dumps(summary, indent=1) + "\n")
     return summary
-
-
-def _write_nofollow_bytes(path: str, data: bytes) -> None:
-    write_text_nofollow(path, data)
 
 
 def _summary(spec, rows, complete, wall, workers, ran) -> dict:

@@ -20,18 +20,9 @@ from fmus.controller.model import controller_from_dict
 from fmus.packaging.build import build_fmus
 from fmus.parameters import PlantParameters
 from fmus.plant import assemble_plant
-from orchestrator.commands.sweep.metrics import (
-    DECISIVE,
-    OBJECT_OUTPUTS,
-    _channel_bonds,
-    _loop_settings,
-    _prediction_error,
-    _roles,
-    _step_metrics,
-    closed_loop_max_real,
-    cosim_metrics,
-    monolithic,
-)
+from orchestrator.commands.sweep.metrics import (DECISIVE, OBJECT_OUTPUTS, _channel_bonds, _loop_settings,
+                                                 _prediction_error, _roles, _step_metrics, closed_loop_max_real,
+                                                 cosim_metrics, monolithic)
 from orchestrator.engine import fmu as fmu_mod
 from orchestrator.engine.loop_prediction import sampled_growth_rate
 from orchestrator.engine.master import RunFailed, run_system
